@@ -1,0 +1,1 @@
+"""instruments: the hardware boundary (camera and telescope interfaces, wire protocol, drivers)."""

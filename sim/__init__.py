@@ -1,0 +1,1 @@
+"""sim: the simulated Keck/NIRC2 vortex-coronagraph observatory."""
