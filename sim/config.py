@@ -1,0 +1,463 @@
+"""Validated simulator configuration: config/sim.toml and the named scenarios."""
+
+from __future__ import annotations
+
+import datetime as dt
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+__all__ = [
+    "Aberrations",
+    "ConfigError",
+    "DetectorSettings",
+    "Disturbances",
+    "Endpoints",
+    "Instrument",
+    "Limits",
+    "LyotSettings",
+    "LyotStep",
+    "MappingError",
+    "Profile",
+    "Sampling",
+    "Scenario",
+    "ScenarioChange",
+    "SimConfig",
+    "StarSettings",
+    "Target",
+    "VortexSettings",
+    "load_scenario",
+    "load_sim_config",
+    "repo_root",
+    "scenario_names",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration file is missing, unreadable or invalid; the message names file and key."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+Pair = tuple[float, float]
+
+
+# ----------------------------------------------------------------------------- sim.toml
+
+
+class Endpoints(_Strict):
+    """ZeroMQ endpoints the simulator binds."""
+
+    camera: str = Field("tcp://127.0.0.1:5580", min_length=6)
+    telescope: str = Field("tcp://127.0.0.1:5581", min_length=6)
+    control: str = Field("tcp://127.0.0.1:5582", min_length=6)
+
+    @field_validator("camera", "telescope", "control")
+    @classmethod
+    def _zmq_scheme(cls, value: str) -> str:
+        if not value.startswith(("tcp://", "ipc://", "inproc://")):
+            raise ValueError("must start with tcp://, ipc:// or inproc://")
+        return value
+
+
+class Limits(_Strict):
+    """Wire limits: finite message size, high-water marks, remembered request ids."""
+
+    max_message_bytes: int = Field(64 * 1024 * 1024, ge=1024, le=1 << 30)
+    hwm: int = Field(100, ge=1, le=100_000)
+    request_memory: int = Field(1024, ge=1, le=1_000_000)
+
+
+class Instrument(_Strict):
+    """Keck/NIRC2 L′ numbers: geometry, plate scale, overheads (PHYSICS.md)."""
+
+    name: str = "NIRC2"
+    wavelength_m: float = Field(3.776e-6, ge=1e-7, le=2e-5)
+    pixel_scale_mas: float = Field(9.971, ge=1.0, le=100.0)
+    pupil_diameter_m: float = Field(10.93, ge=1.0, le=50.0)
+    lyot_outer_fraction: float = Field(0.80, ge=0.1, le=1.0)
+    lyot_inner_fraction: float = Field(0.27, ge=0.0, le=0.9)
+    lyot_spider_fraction: float = Field(0.0061, ge=0.0, le=0.1)
+    obstruction_fraction: float = Field(0.24, ge=0.0, le=0.9)
+    spider_fraction: float = Field(0.0023, ge=0.0, le=0.1)
+    gap_fraction: float = Field(2.7e-4, ge=0.0, le=0.01)
+    vortex_center_px: Pair = (542.0, 497.0)
+    full_frame_px: int = Field(1024, ge=128, le=4096)
+    overhead_per_frame_s: float = Field(17.0, ge=0.0, le=120.0)
+    overhead_per_coadd_s: float = Field(0.08, ge=0.0, le=10.0)
+    settle_s: float = Field(3.0, ge=0.0, le=60.0)
+    subarrays: tuple[int, ...] = (128, 256, 512, 1024)
+    min_itime_s: dict[str, Annotated[float, Field(gt=0.0, le=10.0)]] = Field(
+        default_factory=lambda: {"128": 0.005, "256": 0.02, "512": 0.05, "1024": 0.18}
+    )
+    max_itime_s: float = Field(600.0, gt=0.0, le=3600.0)
+    max_coadds: int = Field(10_000, ge=1, le=100_000)
+    sampmodes: tuple[int, ...] = (1, 2, 3)
+    coronagraph_radius_lod: float = Field(3.0, ge=0.5, le=20.0)
+    halo_extent_px: int = Field(2048, ge=256, le=8192)
+
+
+class DetectorSettings(_Strict):
+    """NIRC2 InSb detector numbers (fed to sim.detector.DetectorConfig where it has the field)."""
+
+    gain_e_per_dn: float = Field(4.0, gt=0.0, le=100.0)
+    read_noise_e: float = Field(80.0, ge=0.0, le=1000.0)
+    dark_e_per_s: float = Field(0.1, ge=0.0, le=100.0)
+    sky_e_per_s_px: float = Field(3.0e4, ge=0.0, le=1e6)
+    saturation_dn: float = Field(16000.0, ge=100.0, le=1e6)
+    nonlinearity_dn: float = Field(10000.0, ge=100.0, le=1e6)
+    glow_sigma_px: float = Field(6.0, gt=0.0, le=100.0)
+    glow_contrast: float = Field(0.05, ge=0.0, le=10.0)
+    bad_pixel_fraction: float = Field(0.002, ge=0.0, le=0.2)
+    throughput: float = Field(0.3, gt=0.0, le=1.0)
+    seed: int = Field(20150609, ge=0)
+
+
+class Sampling(_Strict):
+    """Optics sampling (the fields of sim.optics.OpticsSampling)."""
+
+    pupil_px: int = Field(256, ge=32, le=2048)
+    pupil_supersample: int = Field(4, ge=1, le=16)
+    vortex_q: int = Field(4, ge=1, le=64)
+    vortex_scaling_factor: int = Field(4, ge=1, le=64)
+    vortex_window_size: int = Field(32, ge=4, le=512)
+    patch_px: int = Field(256, ge=32, le=1024)
+
+
+class Profile(_Strict):
+    """A simulator fidelity profile: optics sampling and AO realisations per frame."""
+
+    sampling: Sampling = Sampling()
+    ao_realisations: int = Field(16, ge=1, le=1024)
+
+
+class SimConfig(_Strict):
+    """Everything in config/sim.toml."""
+
+    default_profile: str = "full"
+    default_scenario: str = "keck-oct2015"
+    scenarios_dir: str = "config/scenarios"
+    endpoints: Endpoints = Endpoints()
+    limits: Limits = Limits()
+    instrument: Instrument = Instrument()
+    detector: DetectorSettings = DetectorSettings()
+    profiles: dict[str, Profile] = Field(
+        default_factory=lambda: {"fast": Profile(ao_realisations=2), "full": Profile()}
+    )
+    source: str = Field("", exclude=True)
+
+    @property
+    def lyot_diameter_m(self) -> float:
+        """D_L in metres."""
+        return self.instrument.lyot_outer_fraction * self.instrument.pupil_diameter_m
+
+    @property
+    def lod_px(self) -> float:
+        """λ/D_L in detector pixels, derived from config (never a literal)."""
+        lod_rad = self.instrument.wavelength_m / self.lyot_diameter_m
+        lod_mas = lod_rad * 180.0 / 3.141592653589793 * 3600e3
+        return lod_mas / self.instrument.pixel_scale_mas
+
+    def profile(self, name: str | None = None) -> Profile:
+        """The named profile (default: default_profile); KeyError lists the known ones."""
+        key = name or self.default_profile
+        if key not in self.profiles:
+            raise ValueError(f"unknown simulator profile {key!r}; known: {sorted(self.profiles)}")
+        return self.profiles[key]
+
+
+# ----------------------------------------------------------------------------- scenarios
+
+
+class Target(_Strict):
+    """The observed star."""
+
+    name: str = "HR 8799"
+    ra_deg: float = Field(346.8696, ge=0.0, lt=360.0)
+    dec_deg: float = Field(21.1342, ge=-90.0, le=90.0)
+    lp_mag: float = Field(5.2, ge=-2.0, le=16.0)
+
+
+class StarSettings(_Strict):
+    """Where the star starts, relative to the vortex centre."""
+
+    initial_offset_lod: Pair = (0.0, 0.0)
+
+
+class Disturbances(_Strict):
+    """AO residuals, tip-tilt jitter and slow drift (PHYSICS.md 'Realistic disturbances')."""
+
+    ao_enabled: bool = True
+    ao_strehl: float = Field(0.87, ge=0.5, le=0.99)
+    ao_coherence_time_s: float = Field(0.05, gt=0.0, le=100.0)
+    ao_realisations: int | None = Field(None, ge=1, le=1024)
+    jitter_rms_mas: float = Field(3.0, ge=0.0, le=50.0)
+    drift_enabled: bool = True
+    drift_rate_mas_per_min: float = Field(2.7, ge=0.0, le=100.0)
+    drift_direction_deg: float = Field(100.0, ge=-360.0, le=360.0)
+    drift_random_walk_mas_per_sqrt_min: float = Field(0.5, ge=0.0, le=50.0)
+    drift_pupil_rotation_mas: float = Field(0.0, ge=0.0, le=200.0)
+
+
+class LyotStep(_Strict):
+    """A Lyot-stop move at a given virtual time ("the wheel moves")."""
+
+    t_s: float = Field(ge=0.0)
+    shift: Pair
+    rotation_deg: float = Field(0.0, ge=-180.0, le=180.0)
+
+
+class LyotSettings(_Strict):
+    """Lyot-stop misalignment, as a fraction of the 10.93 m pupil diameter."""
+
+    shift: Pair = (0.0, 0.0)
+    rotation_deg: float = Field(0.0, ge=-180.0, le=180.0)
+    steps: tuple[LyotStep, ...] = ()
+
+    @field_validator("shift")
+    @classmethod
+    def _shift_range(cls, value: Pair) -> Pair:
+        if any(abs(v) > 0.1 for v in value):
+            raise ValueError("each component must lie in [-0.1, 0.1] (fraction of D)")
+        return value
+
+
+ZERNIKE_KEYS = ("defocus", "astig0", "astig45", "coma_x", "coma_y", "trefoil0", "trefoil30")
+
+
+class Aberrations(_Strict):
+    """Static aberrations, Noll-normalised nm rms at the wavelength."""
+
+    defocus: float = Field(0.0, ge=-500.0, le=500.0)
+    astig0: float = Field(0.0, ge=-500.0, le=500.0)
+    astig45: float = Field(0.0, ge=-500.0, le=500.0)
+    coma_x: float = Field(0.0, ge=-500.0, le=500.0)
+    coma_y: float = Field(0.0, ge=-500.0, le=500.0)
+    trefoil0: float = Field(0.0, ge=-500.0, le=500.0)
+    trefoil30: float = Field(0.0, ge=-500.0, le=500.0)
+
+    def as_dict(self) -> dict[str, float]:
+        """Non-zero terms only, in the form sim.optics.set_aberrations takes."""
+        return {k: float(v) for k, v in self.model_dump().items() if v != 0.0}
+
+
+class MappingError(_Strict):
+    """Imperfect command mapping: commanded detector offset → actual star motion."""
+
+    rotation_deg: float = Field(0.0, ge=-45.0, le=45.0)
+    scale_error: float = Field(0.0, ge=-0.5, le=0.5)
+    flip: Literal["none", "x", "y"] = "none"
+
+
+class VortexSettings(_Strict):
+    """Vortex model and centre (default: the instrument's nominal centre)."""
+
+    kind: Literal["scalar+2", "scalar-2", "vector"] = "scalar+2"
+    center_px: Pair | None = None
+
+
+class Scenario(_Strict):
+    """A named, complete, seeded set of observing conditions."""
+
+    name: str = Field(min_length=1)
+    description: str = ""
+    seed: int = Field(ge=0, le=2**63 - 1)
+    epoch_utc: dt.datetime
+    target: Target = Target()
+    star: StarSettings = StarSettings()
+    disturbances: Disturbances = Disturbances()
+    lyot: LyotSettings = LyotSettings()
+    aberrations: Aberrations = Aberrations()
+    mapping: MappingError = MappingError()
+    vortex: VortexSettings = VortexSettings()
+    source: str = Field("", exclude=True)
+
+    @field_validator("epoch_utc")
+    @classmethod
+    def _utc(cls, value: dt.datetime) -> dt.datetime:
+        if value.tzinfo is None:
+            raise ValueError("must carry a time zone (write it as 2015-10-25T06:50:00Z)")
+        return value.astimezone(dt.UTC)
+
+
+class ScenarioChange(_Strict):
+    """A live change for the sim-only control endpoint; absent fields stay as they are."""
+
+    lyot_shift: Pair | None = None
+    lyot_step: Pair | None = None
+    lyot_rotation_deg: float | None = Field(None, ge=-180.0, le=180.0)
+    drift_enabled: bool | None = None
+    jitter_rms_mas: float | None = Field(None, ge=0.0, le=50.0)
+    ao_enabled: bool | None = None
+    aberrations: Aberrations | None = None
+    star_jump_px: Pair | None = None
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def repo_root() -> Path:
+    """The directory that holds config/ (the source tree of the editable install)."""
+    here = Path(__file__).resolve().parent.parent
+    for candidate in (here, Path.cwd()):
+        if (candidate / "config").is_dir():
+            return candidate
+    return here
+
+
+def _format_validation(path: Path | str, err: ValidationError, model: type[BaseModel]) -> str:
+    lines = [f"{path}: invalid configuration ({err.error_count()} problem(s))"]
+    for item in err.errors():
+        loc = ".".join(str(p) for p in item["loc"]) or "<root>"
+        msg = item["msg"]
+        ctx = item.get("ctx") or {}
+        kind = item["type"]
+        if kind == "extra_forbidden":
+            parent = _model_at(model, tuple(item["loc"][:-1]))
+            allowed = sorted(k for k in parent.model_fields if k != "source") if parent else []
+            lines.append(f"  {loc}: unknown key; allowed keys here: {', '.join(allowed)}")
+            continue
+        bounds = []
+        for name, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
+            if name in ctx:
+                bounds.append(f"{sym} {ctx[name]}")
+        rng = _range_of(model, item["loc"])
+        detail = f"; allowed range: {rng}" if rng else ""
+        if not rng and bounds:
+            detail = f"; allowed range: {' and '.join(bounds)}"
+        got = item.get("input")
+        got_text = f" (got {got!r})" if not isinstance(got, dict | list) else ""
+        lines.append(f"  {loc}: {msg}{got_text}{detail}")
+    return "\n".join(lines)
+
+
+def _model_at(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:
+    """The pydantic model class that holds the last element of loc (None if not a model)."""
+    current: Any = model
+    for part in loc:
+        current = _strip_optional(current)
+        if isinstance(current, type) and issubclass(current, BaseModel):
+            field = current.model_fields.get(str(part))
+            if field is None:
+                return None
+            current = field.annotation
+            continue
+        origin = typing.get_origin(current)
+        args = typing.get_args(current)
+        if origin is dict and args:
+            current = args[-1]  # a free key (profile name): step into the value type
+        elif origin is tuple and args:
+            current = args[0]  # an index into a tuple
+        else:
+            return None
+    current = _strip_optional(current)
+    if isinstance(current, type) and issubclass(current, BaseModel):
+        return current
+    return None
+
+
+def _strip_optional(annotation: Any) -> Any:
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        members = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if len(members) == 1:
+            return members[0]
+    return annotation
+
+
+def _range_of(model: type[BaseModel], loc: tuple[Any, ...]) -> str:
+    """'[lo, hi]' from the Field(ge/le) metadata of the field at loc, if it has bounds."""
+    if not loc:
+        return ""
+    parent = _model_at(model, tuple(loc[:-1]))
+    if parent is None:
+        return ""
+    field = parent.model_fields.get(str(loc[-1]))
+    if field is None:
+        return ""
+    lo = hi = None
+    lo_sym, hi_sym = "[", "]"
+    for meta in field.metadata:
+        if getattr(meta, "ge", None) is not None:
+            lo = meta.ge
+        if getattr(meta, "gt", None) is not None:
+            lo, lo_sym = meta.gt, "("
+        if getattr(meta, "le", None) is not None:
+            hi = meta.le
+        if getattr(meta, "lt", None) is not None:
+            hi, hi_sym = meta.lt, ")"
+    if lo is None and hi is None:
+        return ""
+    return f"{lo_sym}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{hi_sym}"
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{path}: file not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+
+
+def load_sim_config(path: str | Path | None = None) -> SimConfig:
+    """Read and validate config/sim.toml (default <repo>/config/sim.toml)."""
+    p = Path(path) if path is not None else repo_root() / "config" / "sim.toml"
+    data = _read_toml(p)
+    try:
+        cfg = SimConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation(p, exc, SimConfig)) from None
+    if cfg.default_profile not in cfg.profiles:
+        raise ConfigError(
+            f"{p}: default_profile: {cfg.default_profile!r} is not one of the profiles "
+            f"{sorted(cfg.profiles)}"
+        )
+    return cfg.model_copy(update={"source": str(p)})
+
+
+def default_scenarios_dir(sim_config: SimConfig | None = None) -> Path:
+    """Directory of the named scenarios."""
+    rel = sim_config.scenarios_dir if sim_config is not None else "config/scenarios"
+    p = Path(rel)
+    return p if p.is_absolute() else repo_root() / p
+
+
+def scenario_names(directory: Path | None = None) -> list[str]:
+    """Names of the scenarios shipped in directory (default config/scenarios)."""
+    d = directory or default_scenarios_dir()
+    return sorted(p.stem for p in d.glob("*.toml"))
+
+
+def load_scenario(name_or_path: str | Path, scenarios_dir: Path | None = None) -> Scenario:
+    """Load a scenario by name (config/scenarios/NAME.toml) or by path, validated."""
+    text = str(name_or_path)
+    candidate = Path(text)
+    if text.endswith(".toml") or candidate.is_file():
+        p = candidate
+    else:
+        d = scenarios_dir or default_scenarios_dir()
+        p = d / f"{text}.toml"
+        if not p.is_file():
+            known = ", ".join(scenario_names(d)) or "none"
+            raise ConfigError(f"{p}: no scenario named {text!r}; known: {known}")
+    data = _read_toml(p)
+    try:
+        scen = Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation(p, exc, Scenario)) from None
+    return scen.model_copy(update={"source": str(p)})
+
+
+def parse_change(change: dict[str, Any]) -> ScenarioChange:
+    """Validate a live scenario change; ValueError names the key and its allowed range."""
+    try:
+        return ScenarioChange.model_validate(change)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation("scenario change", exc, ScenarioChange)) from None
