@@ -1,0 +1,692 @@
+"""QACITS estimator: exact-area regions, differential intensities, tip-tilt (pure numpy)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from qacitsd.model import InnerModel, QacitsModel
+
+FloatArray = npt.NDArray[np.float64]
+ArrayLike = npt.ArrayLike
+
+# Weight planes stored per region: positive/negative half along x, then along y.
+_PX, _NX, _PY, _NY = 0, 1, 2, 3
+
+DEFAULT_MAX_BAD_FRACTION = 0.2
+
+
+# --------------------------------------------------------------------------------------------
+# Exact geometry: area of pixel rectangles inside a disk centred on the origin
+# --------------------------------------------------------------------------------------------
+
+
+def _strip_above(x0: FloatArray, x1: FloatArray, h: FloatArray, r: float) -> FloatArray:
+    """Area of the disk ∩ {x0 ≤ X ≤ x1, Y ≥ h} for h ≥ 0 (closed form, vectorised)."""
+    c = np.sqrt(np.maximum(r * r - h * h, 0.0))
+    a = np.clip(x0, -c, c)
+    b = np.clip(x1, -c, c)
+
+    def primitive(x: FloatArray) -> FloatArray:
+        # ∫ (sqrt(r² − x²) − h) dx
+        return 0.5 * (
+            x * np.sqrt(np.maximum(r * r - x * x, 0.0))
+            + r * r * np.arcsin(np.clip(x / r, -1.0, 1.0))
+        ) - h * x
+
+    return primitive(b) - primitive(a)
+
+
+def _signed_column(x0: FloatArray, x1: FloatArray, y: FloatArray, r: float) -> FloatArray:
+    """Signed area of the disk ∩ {x0 ≤ X ≤ x1, 0 ≤ Y ≤ y}, odd in y."""
+    ay = np.abs(y)
+    zero = np.zeros_like(ay)
+    return np.sign(y) * (_strip_above(x0, x1, zero, r) - _strip_above(x0, x1, ay, r))
+
+
+def rect_disk_area(
+    x0: ArrayLike, x1: ArrayLike, y0: ArrayLike, y1: ArrayLike, radius: float
+) -> FloatArray:
+    """Exact area of rectangles [x0, x1] × [y0, y1] inside the disk of `radius` at the origin."""
+    X0 = np.asarray(x0, dtype=np.float64)
+    X1 = np.asarray(x1, dtype=np.float64)
+    Y0 = np.asarray(y0, dtype=np.float64)
+    Y1 = np.asarray(y1, dtype=np.float64)
+    if radius <= 0:
+        return np.zeros(np.broadcast(X0, X1, Y0, Y1).shape)
+    area = _signed_column(X0, X1, Y1, radius) - _signed_column(X0, X1, Y0, radius)
+    # Degenerate (zero-width) rectangles can come out as ±1e-17: clamp to the true range.
+    return np.maximum(area, 0.0)
+
+
+def _pixel_planes(
+    box_x0: int, box_y0: int, w: int, h: int, cx: float, cy: float, radius: float
+) -> FloatArray:
+    """(4, h, w) areas of each box pixel inside the disk, on each side of x = cx and y = cy."""
+    jj = np.arange(box_x0, box_x0 + w, dtype=np.float64) - cx
+    ii = np.arange(box_y0, box_y0 + h, dtype=np.float64) - cy
+    X0, Y0 = np.meshgrid(jj - 0.5, ii - 0.5)
+    X1, Y1 = X0 + 1.0, Y0 + 1.0
+    zero = 0.0
+    planes = np.empty((4, h, w))
+    planes[_PX] = rect_disk_area(np.maximum(X0, zero), np.maximum(X1, zero), Y0, Y1, radius)
+    planes[_NX] = rect_disk_area(np.minimum(X0, zero), np.minimum(X1, zero), Y0, Y1, radius)
+    planes[_PY] = rect_disk_area(X0, X1, np.maximum(Y0, zero), np.maximum(Y1, zero), radius)
+    planes[_NY] = rect_disk_area(X0, X1, np.minimum(Y0, zero), np.minimum(Y1, zero), radius)
+    return planes
+
+
+@dataclass(frozen=True, eq=False)
+class RegionWeights:
+    """Cached exact-area weights of the inner disk and outer annulus in a cropped box."""
+
+    shape: tuple[int, int]           # full image shape (ny, nx)
+    center: tuple[float, float]      # (cx, cy) in image pixels
+    box: tuple[int, int, int, int]   # (x0, y0, x1, y1) of the box, may extend past the frame
+    inside: bool                     # the box lies fully inside the image
+    inner_px: float                  # region radii in pixels
+    outer_px: float
+    planes: FloatArray               # (2, 4, h, w): region (inner, outer) × (px, nx, py, ny)
+    signed: FloatArray               # (6, h*w): dIx_in, dIy_in, dIx_out, dIy_out, area_in, area_out
+    area: tuple[float, float]        # exact region areas (px²): π r_in², π (r_out² − r_in²)
+    support: npt.NDArray[np.bool_]   # (h, w) pixel has a nonzero area in either region
+
+
+def _box(cx: float, cy: float, radius_px: float, pad: int) -> tuple[int, int, int, int]:
+    """Pixel box [x0, x1) × [y0, y1) covering the disk, padded by `pad` pixels."""
+    x0 = math.floor(cx - radius_px - 0.5) - pad
+    x1 = math.ceil(cx + radius_px + 0.5) + pad + 1
+    y0 = math.floor(cy - radius_px - 0.5) - pad
+    y1 = math.ceil(cy + radius_px + 0.5) + pad + 1
+    return x0, y0, x1, y1
+
+
+@lru_cache(maxsize=64)
+def region_weights(
+    shape: tuple[int, int], center: tuple[float, float], inner_px: float, outer_px: float
+) -> RegionWeights:
+    """Exact-area weights of the two regions around a fractional centre (cached)."""
+    cx, cy = center
+    # One pixel of padding so that the mirror of every region pixel has both neighbours.
+    x0, y0, x1, y1 = _box(cx, cy, outer_px, pad=1)
+    w, h = x1 - x0, y1 - y0
+    disk_in = _pixel_planes(x0, y0, w, h, cx, cy, inner_px)
+    disk_out = _pixel_planes(x0, y0, w, h, cx, cy, outer_px)
+    planes = np.stack([disk_in, disk_out - disk_in])
+    # Annulus = difference of two disks: tiny negative round-off is clamped.
+    np.maximum(planes, 0.0, out=planes)
+    signed = np.stack(
+        [
+            planes[0, _PX] - planes[0, _NX],
+            planes[0, _PY] - planes[0, _NY],
+            planes[1, _PX] - planes[1, _NX],
+            planes[1, _PY] - planes[1, _NY],
+            planes[0, _PX] + planes[0, _NX],
+            planes[1, _PX] + planes[1, _NX],
+        ]
+    ).reshape(6, h * w)
+    ny, nx = shape
+    inside = x0 >= 0 and y0 >= 0 and x1 <= nx and y1 <= ny
+    support = (planes[0, _PX] + planes[0, _NX] + planes[1, _PX] + planes[1, _NX]) > 0
+    for arr in (planes, signed, support):
+        arr.setflags(write=False)
+    area = (math.pi * inner_px**2, math.pi * (outer_px**2 - inner_px**2))
+    return RegionWeights(
+        shape=shape,
+        center=(cx, cy),
+        box=(x0, y0, x1, y1),
+        inside=inside,
+        inner_px=inner_px,
+        outer_px=outer_px,
+        planes=planes,
+        signed=signed,
+        area=area,
+        support=support,
+    )
+
+
+@lru_cache(maxsize=32)
+def _disk_weights(
+    shape: tuple[int, int], center: tuple[float, float], radius_px: float
+) -> tuple[tuple[int, int, int, int], FloatArray]:
+    """Box and (h, w) exact pixel areas of one disk (used by psf_flux)."""
+    cx, cy = center
+    x0, y0, x1, y1 = _box(cx, cy, radius_px, pad=0)
+    planes = _pixel_planes(x0, y0, x1 - x0, y1 - y0, cx, cy, radius_px)
+    area = planes[_PX] + planes[_NX]
+    area.setflags(write=False)
+    return (x0, y0, x1, y1), area
+
+
+# --------------------------------------------------------------------------------------------
+# Input checks and cropping
+# --------------------------------------------------------------------------------------------
+
+
+def _check_image(image: ArrayLike, name: str = "image") -> np.ndarray:
+    arr = np.asarray(image)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D array, got ndim={arr.ndim} shape={arr.shape}")
+    if arr.size == 0:
+        raise ValueError(f"{name} is empty")
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_) or np.iscomplexobj(arr):
+        raise ValueError(f"{name} must hold real numbers, got dtype {arr.dtype}")
+    return arr
+
+
+def _check_point(point: Sequence[float], shape: tuple[int, ...], what: str) -> tuple[float, float]:
+    try:
+        px, py = (float(v) for v in point)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be two numbers (x, y), got {point!r}") from exc
+    ny, nx = shape
+    if not (math.isfinite(px) and math.isfinite(py)):
+        raise ValueError(f"{what} must be finite, got ({px}, {py})")
+    # The frame spans the pixel footprints: −0.5 … n − 0.5 in each axis.
+    if not (-0.5 <= px <= nx - 0.5 and -0.5 <= py <= ny - 0.5):
+        raise ValueError(
+            f"{what} ({px:g}, {py:g}) is outside the frame "
+            f"(x in [-0.5, {nx - 0.5:g}], y in [-0.5, {ny - 0.5:g}])"
+        )
+    return px, py
+
+
+def _check_positive(value: float, what: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be a number, got {value!r}") from exc
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{what} must be a positive finite number, got {v!r}")
+    return v
+
+
+def _crop(arr: np.ndarray, box: tuple[int, int, int, int], fill: float | bool) -> np.ndarray:
+    """Slice arr[y0:y1, x0:x1]; parts outside the array are filled with `fill`."""
+    x0, y0, x1, y1 = box
+    ny, nx = arr.shape
+    if x0 >= 0 and y0 >= 0 and x1 <= nx and y1 <= ny:
+        return arr[y0:y1, x0:x1]
+    dtype = np.bool_ if isinstance(fill, bool) else np.float64
+    out: np.ndarray = np.full((y1 - y0, x1 - x0), fill, dtype=dtype)
+    sx0, sy0 = max(x0, 0), max(y0, 0)
+    sx1, sy1 = min(x1, nx), min(y1, ny)
+    if sx1 > sx0 and sy1 > sy0:
+        out[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = arr[sy0:sy1, sx0:sx1]
+    return out
+
+
+def _sky_crop(
+    sky: ArrayLike | float | None, shape: tuple[int, int], box: tuple[int, int, int, int]
+) -> np.ndarray | float:
+    if sky is None:
+        return 0.0
+    sky_arr = np.asarray(sky)
+    if sky_arr.ndim == 0:
+        value = float(sky_arr)
+        if not math.isfinite(value):
+            raise ValueError(f"sky must be finite, got {value!r}")
+        return value
+    if sky_arr.shape != shape:
+        raise ValueError(f"sky shape {sky_arr.shape} differs from the image shape {shape}")
+    return _crop(sky_arr, box, fill=np.nan).astype(np.float64, copy=False)
+
+
+def _mask_crop(
+    mask: ArrayLike | None, shape: tuple[int, int], box: tuple[int, int, int, int]
+) -> np.ndarray | None:
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.shape != shape:
+        raise ValueError(f"mask shape {m.shape} differs from the image shape {shape}")
+    return _crop(m.astype(np.bool_, copy=False), box, fill=True)
+
+
+# --------------------------------------------------------------------------------------------
+# PSF flux (the normaliser)
+# --------------------------------------------------------------------------------------------
+
+
+def psf_flux(
+    image: ArrayLike,
+    position: tuple[float, float],
+    lod_px: float,
+    *,
+    radius_lod: float = 4.0,
+    sky_annulus_lod: tuple[float, float] = (6.0, 8.0),
+    mask: ArrayLike | None = None,
+) -> float:
+    """DN of the off-axis PSF in an exact-area disk of radius_lod·lod_px, local sky removed.
+
+    The sky level is the median of the pixels lying mostly (area fraction ≥ 1/2) in the
+    annulus sky_annulus_lod around `position`, ignoring NaN/masked pixels and the part of the
+    annulus outside the frame.  NaN/masked pixels inside the aperture take the value of their
+    point-symmetric partner about `position` (a PSF is nearly centro-symmetric), or the sky
+    level when that partner is bad too.  The whole aperture must lie inside the frame.
+    """
+    arr = _check_image(image)
+    shape = (int(arr.shape[0]), int(arr.shape[1]))
+    px, py = _check_point(position, shape, "psf position")
+    lod = _check_positive(lod_px, "lod_px")
+    radius_px = _check_positive(radius_lod, "radius_lod") * lod
+    sky_in_lod, sky_out_lod = (float(v) for v in sky_annulus_lod)
+    if not (radius_lod <= sky_in_lod < sky_out_lod):
+        raise ValueError(
+            f"sky_annulus_lod must satisfy radius_lod ≤ inner < outer, got {sky_annulus_lod!r}"
+        )
+    ny, nx = shape
+    if px - radius_px < -0.5 or py - radius_px < -0.5 or px + radius_px > nx - 0.5 or (
+        py + radius_px > ny - 0.5
+    ):
+        raise ValueError(
+            f"psf aperture of radius {radius_px:.1f} px at ({px:g}, {py:g}) extends outside "
+            f"the {nx}x{ny} frame"
+        )
+    m_full = None if mask is None else np.asarray(mask, dtype=np.bool_)
+    if m_full is not None and m_full.shape != shape:
+        raise ValueError(f"mask shape {m_full.shape} differs from the image shape {shape}")
+
+    # Sky: median of the annulus pixels (exact areas decide membership).
+    box_s, area_out = _disk_weights(shape, (px, py), sky_out_lod * lod)
+    _, area_in_s = _disk_weights(shape, (px, py), sky_in_lod * lod)
+    ring = area_out.copy()
+    # Place the inner-disk areas into the outer box (the inner box is nested inside it).
+    bx0_i, by0_i, bx1_i, by1_i = _box(px, py, sky_in_lod * lod, pad=0)
+    ox, oy = bx0_i - box_s[0], by0_i - box_s[1]
+    ring[oy : oy + (by1_i - by0_i), ox : ox + (bx1_i - bx0_i)] -= area_in_s
+    ring_vals = _crop(arr, box_s, fill=np.nan).astype(np.float64, copy=False)
+    ring_bad = ~np.isfinite(ring_vals)
+    if m_full is not None:
+        ring_bad |= _crop(m_full, box_s, fill=True)
+    sel = (ring >= 0.5) & ~ring_bad
+    if np.count_nonzero(sel) < 8:
+        raise ValueError(
+            f"psf_flux: fewer than 8 usable sky pixels in the annulus "
+            f"{sky_in_lod:g}–{sky_out_lod:g} λ/D around ({px:g}, {py:g})"
+        )
+    sky_level = float(np.median(ring_vals[sel]))
+
+    box, area = _disk_weights(shape, (px, py), radius_px)
+    vals = _crop(arr, box, fill=np.nan).astype(np.float64, copy=True) - sky_level
+    bad = ~np.isfinite(vals)
+    if m_full is not None:
+        bad |= _crop(m_full, box, fill=True)
+    bad &= area > 0
+    if bad.any():
+        # Partner of box pixel (i, j) about the position: index (2py − 2y0 − i, 2px − 2x0 − j).
+        ii, jj = np.nonzero(bad)
+        pi = np.rint(2 * (py - box[1]) - ii).astype(int)
+        pj = np.rint(2 * (px - box[0]) - jj).astype(int)
+        h, w = vals.shape
+        ok = (pi >= 0) & (pi < h) & (pj >= 0) & (pj < w)
+        fill = np.zeros(ii.size)
+        okp = np.flatnonzero(ok)
+        partner_good = ~bad[pi[okp], pj[okp]] & np.isfinite(vals[pi[okp], pj[okp]])
+        fill[okp[partner_good]] = vals[pi[okp[partner_good]], pj[okp[partner_good]]]
+        vals[ii, jj] = fill
+    flux = float(np.sum(area * vals))
+    return flux
+
+
+# --------------------------------------------------------------------------------------------
+# Differential intensities
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DifferentialIntensities:
+    """ΔI_x, ΔI_y (flux right − left, top − bottom, over F_psf) in the two regions."""
+
+    inner: tuple[float, float]        # (ΔI_x, ΔI_y) in the disk r < inner_radius_lod
+    outer: tuple[float, float]        # in the annulus inner_radius_lod … outer_radius_lod
+    bad_fraction_inner: float         # area fraction lost to NaN/masked pixels (+ mirrors)
+    bad_fraction_outer: float
+    n_bad: int                        # NaN/masked pixels of the frame touching a region
+    flagged: bool = False             # a region lost more than max_bad_fraction of its area
+    flux_inner: float = math.nan      # region flux over F_psf (sky removed), usable area only
+    flux_outer: float = math.nan
+
+
+def _compensate_axis(
+    planes: FloatArray,
+    bad: npt.NDArray[np.bool_],
+    ii: npt.NDArray[np.intp],
+    jj: npt.NDArray[np.intp],
+    mirror_coord: float,
+    axis: Literal["x", "y"],
+) -> None:
+    """Remove, at the mirror of each bad pixel across the split line, the area it held.
+
+    planes: (2, 2, h, w) = region × (positive side, negative side) for this axis, edited in
+    place.  The mirror point of index k is 2·c − k (c = centre in box coordinates); it falls
+    between two pixels, which share the removal by linear interpolation.  A bad pixel's area
+    on the positive side is removed from the negative side there and vice versa, so both halves
+    lose exactly the same area.  Shares that land on bad pixels move to the good neighbour, and
+    to the nearest good pixel along the line when both neighbours are bad.
+    """
+    h, w = bad.shape
+    k = jj if axis == "x" else ii
+    mirror = 2.0 * mirror_coord - k.astype(np.float64)
+    k0 = np.floor(mirror).astype(np.intp)
+    frac = mirror - k0
+    k1 = k0 + 1
+    n_line = w if axis == "x" else h
+
+    def good_at(kk: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
+        inside = (kk >= 0) & (kk < n_line)
+        kc = np.clip(kk, 0, n_line - 1)
+        g = ~(bad[ii, kc] if axis == "x" else bad[kc, jj])
+        return inside & g
+
+    g0, g1 = good_at(k0), good_at(k1)
+    w0 = np.where(g0, 1.0 - frac, 0.0)
+    w1 = np.where(g1, frac, 0.0)
+    s = w0 + w1
+    # Both neighbours of the mirror point are good but the point sits exactly on one of them
+    # (frac 0 or 1) and that one is bad: the other one takes the share.
+    lone0 = (s == 0) & g0
+    lone1 = (s == 0) & g1 & ~lone0
+    w0 = np.where(lone0, 1.0, w0)
+    w1 = np.where(lone1, 1.0, w1)
+    s = w0 + w1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w0 = np.where(s > 0, w0 / s, 0.0)
+        w1 = np.where(s > 0, w1 / s, 0.0)
+
+    # Areas held by the bad pixels: (region, side, n_bad)
+    held = planes[:, :, ii, jj]
+    removed_from = held[:, ::-1, :]  # positive-side area is removed from the negative side
+
+    def subtract(
+        idx_k: npt.NDArray[np.intp], share: FloatArray, sel: npt.NDArray[np.bool_]
+    ) -> None:
+        if not sel.any():
+            return
+        kk = idx_k[sel]
+        rows = ii[sel] if axis == "x" else kk
+        cols = kk if axis == "x" else jj[sel]
+        amount = removed_from[:, :, sel] * share[sel]
+        for r in range(2):
+            for side in range(2):
+                np.subtract.at(planes[r, side], (rows, cols), amount[r, side])
+
+    subtract(k0, w0, w0 > 0)
+    subtract(k1, w1, w1 > 0)
+
+    # Rare: both neighbours of the mirror point are bad.  Search outwards along the line.
+    unresolved = np.flatnonzero(s == 0)
+    for n in unresolved:
+        base = int(k0[n])
+        target = None
+        for step in range(1, n_line):
+            for cand in (base - step, base + 1 + step):
+                if 0 <= cand < n_line:
+                    is_bad = bad[ii[n], cand] if axis == "x" else bad[cand, jj[n]]
+                    if not is_bad:
+                        target = cand
+                        break
+            if target is not None:
+                break
+        if target is None:
+            continue
+        row, col = (int(ii[n]), target) if axis == "x" else (target, int(jj[n]))
+        planes[:, :, row, col] -= removed_from[:, :, n]
+
+
+def differential_intensities(
+    image: ArrayLike,
+    center: tuple[float, float],
+    lod_px: float,
+    psf_flux_dn: float,
+    *,
+    sky: ArrayLike | float | None = None,
+    mask: ArrayLike | None = None,
+    inner_radius_lod: float = 1.6,
+    outer_radius_lod: float = 2.7,
+    max_bad_fraction: float = DEFAULT_MAX_BAD_FRACTION,
+) -> DifferentialIntensities:
+    """ΔI_x, ΔI_y in the inner disk and outer annulus around a fractional vortex centre.
+
+    Exact pixel-area weights (cached per shape, centre, radii and λ/D); the image is cropped
+    to the regions' box before the sky (scalar or same-shape frame) is subtracted and bad
+    pixels (NaN, inf, mask True, outside the frame) are handled: each one is dropped together
+    with the area at its mirror position across the split line, so both halves lose the same
+    area.  The estimate is flagged when a region loses more than max_bad_fraction of its area.
+    """
+    arr = _check_image(image)
+    shape = (int(arr.shape[0]), int(arr.shape[1]))
+    cx, cy = _check_point(center, shape, "center")
+    lod = _check_positive(lod_px, "lod_px")
+    fpsf = _check_positive(psf_flux_dn, "psf_flux_dn")
+    r_in = _check_positive(inner_radius_lod, "inner_radius_lod")
+    r_out = _check_positive(outer_radius_lod, "outer_radius_lod")
+    if r_out <= r_in:
+        raise ValueError(
+            f"outer_radius_lod ({r_out:g}) must exceed inner_radius_lod ({r_in:g})"
+        )
+    weights = region_weights(shape, (cx, cy), r_in * lod, r_out * lod)
+    box = weights.box
+
+    crop = _crop(arr, box, fill=np.nan).astype(np.float64, copy=False)
+    sky_c = _sky_crop(sky, shape, box)
+    data = crop - sky_c
+    bad = ~np.isfinite(data)
+    mask_c = _mask_crop(mask, shape, box)
+    if mask_c is not None:
+        bad |= mask_c
+
+    h, w = data.shape
+    if not bad.any():
+        sums = weights.signed @ data.reshape(h * w)
+        flux_in, flux_out = float(sums[4]), float(sums[5])
+        return DifferentialIntensities(
+            inner=(float(sums[0]) / fpsf, float(sums[1]) / fpsf),
+            outer=(float(sums[2]) / fpsf, float(sums[3]) / fpsf),
+            bad_fraction_inner=0.0,
+            bad_fraction_outer=0.0,
+            n_bad=0,
+            flagged=False,
+            flux_inner=flux_in / fpsf,
+            flux_outer=flux_out / fpsf,
+        )
+
+    # Count only real frame pixels (not the out-of-frame padding) that touch a region.
+    x0, y0, x1, y1 = box
+    in_frame = np.zeros((h, w), dtype=np.bool_)
+    in_frame[max(0, -y0) : h - max(0, y1 - shape[0]), max(0, -x0) : w - max(0, x1 - shape[1])] = (
+        True
+    )
+    n_bad = int(np.count_nonzero(bad & weights.support & in_frame))
+
+    ii, jj = np.nonzero(bad)
+    data = np.where(bad, 0.0, data)
+    results: dict[str, float] = {}
+    lost = np.zeros((2, 2))  # region × axis
+    for axis, (p, n) in (("x", (_PX, _NX)), ("y", (_PY, _NY))):
+        planes = np.array(weights.planes[:, [p, n]])  # (2, 2, h, w) copy
+        mirror_c = (cx - x0) if axis == "x" else (cy - y0)
+        _compensate_axis(planes, bad, ii, jj, mirror_c, axis)  # type: ignore[arg-type]
+        planes[:, :, ii, jj] = 0.0
+        a_idx = 0 if axis == "x" else 1
+        for r, name in enumerate(("inner", "outer")):
+            pos = float(np.sum(planes[r, 0] * data))
+            neg = float(np.sum(planes[r, 1] * data))
+            results[f"{name}_{axis}"] = (pos - neg) / fpsf
+            remaining = float(planes[r, 0].sum() + planes[r, 1].sum())
+            lost[r, a_idx] = max(0.0, 1.0 - remaining / weights.area[r])
+            if axis == "x":
+                results[f"flux_{name}"] = (pos + neg) / fpsf
+    bad_in = float(min(1.0, lost[0].max()))
+    bad_out = float(min(1.0, lost[1].max()))
+    return DifferentialIntensities(
+        inner=(results["inner_x"], results["inner_y"]),
+        outer=(results["outer_x"], results["outer_y"]),
+        bad_fraction_inner=bad_in,
+        bad_fraction_outer=bad_out,
+        n_bad=n_bad,
+        flagged=bool(bad_in > max_bad_fraction or bad_out > max_bad_fraction),
+        flux_inner=results["flux_inner"],
+        flux_outer=results["flux_outer"],
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Models → tip-tilt
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TipTiltEstimate:
+    """Tip-tilt (λ/D_L, star − vortex centre) from the two regions, with validity flags."""
+
+    tt_inner: tuple[float, float]     # λ/D_L
+    tt_outer: tuple[float, float]
+    tt: tuple[float, float]           # what the loop uses
+    valid: bool
+    inner_in_range: bool
+    outer_in_range: bool
+    bad_fraction: float
+    tt_combined: tuple[float, float] = (math.nan, math.nan)  # both regions, sensitivity-weighted
+    inner_valid: bool = False         # finite, in range, region not flagged
+    outer_valid: bool = False
+    source: str = "outer"             # which estimate `tt` is: outer | inner | combined
+    reason: str = ""                  # why the estimate is not valid (empty when valid)
+
+
+def _invert_inner(inner: InnerModel, s: float) -> list[float]:
+    """Real roots t of a(t−x₀)³ + b(t−x₀)² + c(t−x₀) = s."""
+    coeffs = [inner.a, inner.b, inner.c, -s]
+    # Drop leading zeros so np.roots handles a degenerate (quadratic/linear) model.
+    while coeffs and coeffs[0] == 0:
+        coeffs.pop(0)
+    if len(coeffs) < 2:
+        return []
+    roots = np.roots(coeffs)
+    scale = max(1.0, float(np.abs(roots).max())) if roots.size else 1.0
+    real = roots[np.abs(roots.imag) <= 1e-7 * scale].real
+    return [float(u + inner.x0) for u in real]
+
+
+def _inner_slope(inner: InnerModel, t: float) -> float:
+    u = t - inner.x0
+    return 3 * inner.a * u * u + 2 * inner.b * u + inner.c
+
+
+def estimate_tiptilt(
+    di: DifferentialIntensities,
+    model: QacitsModel,
+    *,
+    combine: Literal["outer", "combined"] = "outer",
+) -> TipTiltEstimate:
+    """Invert the model: outer linear (or 2×2 response), inner cubic on the consistent branch.
+
+    Outer: T = (ΔI − b)/a per axis, or T = M⁻¹(ΔI − offset) when the model has a 2×2 response.
+    Inner: amplitude and direction from the (ΔI_x, ΔI_y) pair — the cubic is solved for the
+    signed amplitude t along the ΔI direction u, and of its real roots (T = t·u) the one
+    nearest the outer estimate is kept (the smallest |t| when the outer one is unusable).
+    `tt`: with combine="outer" (the Keck loop) the outer estimate inside its linear range, the
+    inner one beyond it when valid; with combine="combined", the mean of both weighted by
+    their squared local slopes where both are valid.  `tt_combined` always carries the latter.
+    """
+    max_bad = model.max_bad_fraction
+    outer_ok_px = di.bad_fraction_outer <= max_bad
+    inner_ok_px = di.bad_fraction_inner <= max_bad
+    d_out = np.array(di.outer, dtype=np.float64)
+    d_in = np.array(di.inner, dtype=np.float64)
+
+    # Outer linear inversion.
+    if model.response is not None:
+        m = model.response.as_array()
+        t_out = np.linalg.solve(m, d_out - np.array(model.response.offset))
+        slope_out = float(math.sqrt(abs(np.linalg.det(m))))
+    else:
+        t_out = (d_out - model.outer.b) / model.outer.a
+        slope_out = abs(model.outer.a)
+    amp_out = float(np.hypot(*t_out))
+    outer_finite = bool(np.all(np.isfinite(t_out)))
+    outer_in_range = outer_finite and amp_out <= model.outer_range_lod
+    outer_valid = outer_finite and outer_ok_px and amp_out <= model.max_valid_lod
+
+    # Inner cubic inversion along the ΔI direction.
+    amp_di = float(np.hypot(*d_in))
+    if np.all(np.isfinite(d_in)):
+        if amp_di > 0:
+            u = d_in / amp_di
+        elif outer_valid and amp_out > 0:
+            u = t_out / amp_out
+        else:
+            u = np.array([1.0, 0.0])
+        roots = _invert_inner(model.inner, amp_di)
+    else:
+        u, roots = np.array([1.0, 0.0]), []
+    if roots:
+        candidates = [r * u for r in roots]
+        if outer_valid:
+            dist = [float(np.hypot(*(c - t_out))) for c in candidates]
+            k = int(np.argmin(dist))
+        else:
+            k = int(np.argmin([abs(r) for r in roots]))
+        t_in = candidates[k]
+        slope_in = abs(_inner_slope(model.inner, roots[k]))
+    else:
+        t_in = np.array([math.nan, math.nan])
+        slope_in = 0.0
+    amp_in = float(np.hypot(*t_in))
+    inner_finite = bool(np.all(np.isfinite(t_in)))
+    inner_in_range = inner_finite and amp_in <= model.inner_range_lod
+    inner_valid = inner_finite and inner_ok_px and inner_in_range
+
+    # Both regions, weighted by the square of their local sensitivity dΔI/dT.
+    w_out = slope_out**2 if outer_valid and outer_in_range else 0.0
+    w_in = slope_in**2 if inner_valid else 0.0
+    if w_out + w_in > 0:
+        t_comb = (w_out * np.nan_to_num(t_out) + w_in * np.nan_to_num(t_in)) / (w_out + w_in)
+    elif outer_valid:
+        t_comb = t_out
+    else:
+        t_comb = np.array([math.nan, math.nan])
+
+    if combine == "combined":
+        tt, source = t_comb, "combined"
+    elif outer_in_range or not inner_valid:
+        tt, source = t_out, "outer"
+    else:
+        tt, source = t_in, "inner"
+
+    bad_fraction = max(di.bad_fraction_inner, di.bad_fraction_outer)
+    reasons = []
+    if not np.all(np.isfinite(tt)):
+        reasons.append("no finite estimate")
+    elif float(np.hypot(*tt)) > model.max_valid_lod:
+        reasons.append(f"|tt| beyond max_valid_lod={model.max_valid_lod:g}")
+    if source in ("outer", "combined") and not outer_ok_px:
+        reasons.append(f"outer region lost {di.bad_fraction_outer:.0%} of its area")
+    if source in ("inner", "combined") and not inner_ok_px:
+        reasons.append(f"inner region lost {di.bad_fraction_inner:.0%} of its area")
+    valid = not reasons
+
+    def pair(v: np.ndarray) -> tuple[float, float]:
+        return (float(v[0]), float(v[1]))
+
+    return TipTiltEstimate(
+        tt_inner=pair(t_in),
+        tt_outer=pair(t_out),
+        tt=pair(tt),
+        valid=valid,
+        inner_in_range=bool(inner_in_range),
+        outer_in_range=bool(outer_in_range),
+        bad_fraction=float(bad_fraction),
+        tt_combined=pair(t_comb),
+        inner_valid=bool(inner_valid),
+        outer_valid=bool(outer_valid),
+        source=source,
+        reason="; ".join(reasons),
+    )
