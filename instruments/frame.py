@@ -1,0 +1,49 @@
+"""Frame: the pixels of one exposure with their origin, timing and FITS-ready header."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera read-out: pixels of a sub-array and where/when/how they were taken.
+
+    `origin_px` is the (x0, y0) full-frame, 0-based position of pixels[0, 0].  Time is the
+    frame's own: `start_utc` (DATE-OBS) and `start_s`, seconds in the source's time base
+    (virtual seconds since the scenario epoch under the simulator).  Pixels received over the
+    wire are a view on the message buffer (zero copy); that buffer belongs to this frame alone.
+    """
+
+    pixels: np.ndarray
+    origin_px: tuple[int, int]
+    itime_s: float
+    coadds: int
+    header: dict[str, Any] = field(default_factory=dict)
+    start_s: float = 0.0
+    start_utc: datetime | None = None
+    duration_s: float | None = None
+    sampmode: int | None = None
+    request_id: str | None = None
+
+    @property
+    def exptime_s(self) -> float:
+        """Total integration of the frame: ITIME × COADDS."""
+        return self.itime_s * self.coadds
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Shape of the pixel array (rows, columns)."""
+        return tuple(self.pixels.shape)
+
+    def to_full_frame(self, x_px: float, y_px: float) -> tuple[float, float]:
+        """Convert a position in this frame's pixels to full-frame pixels."""
+        return (x_px + self.origin_px[0], y_px + self.origin_px[1])
+
+    def from_full_frame(self, x_px: float, y_px: float) -> tuple[float, float]:
+        """Convert a full-frame position to this frame's pixels."""
+        return (x_px - self.origin_px[0], y_px - self.origin_px[1])

@@ -1,0 +1,793 @@
+"""Message framing, schemas and versioning shared by every ZeroMQ socket of the project.
+
+A message is ``[topic (PUB only)] [tag/version] [JSON header] [optional raw array payload]``,
+ROUTER envelopes aside.  Headers are pydantic models; the payload is C-order array data whose
+dtype (with byte order), shape and length the header states.  Never pickle.
+
+Requests (DEALER → ROUTER) carry a random UUID4 id, a command and arguments.  The server
+acknowledges at once, then sends one final reply (`ok` + result, or an error {code, message}).
+`RequestServer` remembers recent ids so a re-sent request never runs twice; `RequestClient`
+times out, rebuilds its socket (lazy pirate) and re-sends under the same id.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import uuid
+from collections import Counter, OrderedDict
+from collections.abc import Awaitable, Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import zmq
+import zmq.asyncio
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from instruments.errors import (
+    InstrumentAborted,
+    InstrumentTimeout,
+    ProtocolError,
+    RemoteError,
+)
+from qacitsd.logs import get_logger
+
+PROTOCOL_TAG = "QACITS"
+PROTOCOL_VERSION = 1
+
+DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+DEFAULT_MAX_HEADER_BYTES = 1024 * 1024
+DEFAULT_HWM = 100
+DEFAULT_REQUEST_MEMORY = 1024
+DEFAULT_MEMORY_BYTES = 256 * 1024 * 1024
+
+# error codes of final replies (docs/protocol.md lists them)
+BAD_MESSAGE = "bad_message"
+BAD_PROTOCOL = "bad_protocol"
+VERSION_MISMATCH = "version_mismatch"
+TOO_LARGE = "too_large"
+UNKNOWN_COMMAND = "unknown_command"
+INVALID_ARGUMENT = "invalid_argument"
+ID_CONFLICT = "id_conflict"
+ABORTED = "aborted"
+BUSY = "busy"
+INTERNAL = "internal"
+
+_ALLOWED_KINDS = frozenset("biufc")
+
+
+# --------------------------------------------------------------------------------------------
+# Schemas
+
+
+class ArraySpec(BaseModel):
+    """Describes the raw payload frame: numpy dtype string (byte order explicit) and shape."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    dtype: str = Field(max_length=16)
+    shape: tuple[int, ...]
+    order: Literal["C"] = "C"
+
+    @field_validator("dtype")
+    @classmethod
+    def _plain_dtype(cls, value: str) -> str:
+        try:
+            dt = np.dtype(value)
+        except TypeError as exc:
+            raise ValueError(f"unknown dtype {value!r}") from exc
+        if dt.kind not in _ALLOWED_KINDS or dt.fields is not None or dt.subdtype is not None:
+            raise ValueError(f"dtype {value!r} not allowed (plain bool/int/uint/float/complex)")
+        return dt.str
+
+    @field_validator("shape")
+    @classmethod
+    def _sane_shape(cls, value: tuple[int, ...]) -> tuple[int, ...]:
+        if len(value) > 8 or any(n < 0 for n in value):
+            raise ValueError(f"shape {value} not allowed (≤ 8 non-negative dimensions)")
+        return value
+
+    @property
+    def nbytes(self) -> int:
+        """Length the payload frame must have."""
+        return int(np.prod(self.shape, dtype=np.int64)) * np.dtype(self.dtype).itemsize
+
+
+class ErrorInfo(BaseModel):
+    """Error of a failed request: a stable machine code and a message for humans."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    code: str = Field(max_length=64)
+    message: str
+
+
+def _check_uuid(value: str) -> str:
+    try:
+        uuid.UUID(value)
+    except ValueError as exc:
+        raise ValueError(f"id {value!r} is not a UUID") from exc
+    return value
+
+
+class RequestHeader(BaseModel):
+    """A request: id (random UUID4, never reused), command, JSON arguments, optional array."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["request"] = "request"
+    id: str = Field(max_length=64)
+    command: str = Field(pattern=r"^[a-z][a-z0-9_.]{0,63}$")
+    args: dict[str, Any] = Field(default_factory=dict)
+    array: ArraySpec | None = None
+    token: str | None = Field(default=None, max_length=256)  # client token (daemon lock)
+
+    @field_validator("id")
+    @classmethod
+    def _uuid(cls, value: str) -> str:
+        return _check_uuid(value)
+
+
+class AckHeader(BaseModel):
+    """Sent at once on receipt; `eta_s` is the server's guess of the wall time the work takes."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["ack"] = "ack"
+    id: str
+    command: str = ""
+    eta_s: float | None = None
+
+
+class ReplyHeader(BaseModel):
+    """The final reply: ok with a result (and optional array), or an error."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["reply"] = "reply"
+    id: str | None = None
+    ok: bool
+    result: Any = None
+    error: ErrorInfo | None = None
+    array: ArraySpec | None = None
+
+    @model_validator(mode="after")
+    def _ok_xor_error(self) -> ReplyHeader:
+        if self.ok == (self.error is not None):
+            raise ValueError("a reply has ok=true and no error, or ok=false and an error")
+        return self
+
+
+class EventHeader(BaseModel):
+    """A PUB message: topic, sequence number, data, optional array."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["event"] = "event"
+    topic: str
+    seq: int = 0
+    data: dict[str, Any] = Field(default_factory=dict)
+    array: ArraySpec | None = None
+
+
+ServerMessage = Annotated[AckHeader | ReplyHeader, Field(discriminator="kind")]
+_SERVER_MESSAGE: TypeAdapter[AckHeader | ReplyHeader] = TypeAdapter(ServerMessage)
+
+
+# --------------------------------------------------------------------------------------------
+# Framing helpers
+
+
+def new_request_id() -> str:
+    """A fresh random request id (UUID4): never repeats, even across restarts."""
+    return str(uuid.uuid4())
+
+
+def tag_frame(version: int = PROTOCOL_VERSION) -> bytes:
+    """The protocol tag + version frame, e.g. b"QACITS/1"."""
+    return f"{PROTOCOL_TAG}/{version}".encode()
+
+
+_TAG = tag_frame()
+
+
+def parse_tag(frame: bytes | memoryview) -> int:
+    """Check the tag frame; return the version, or raise ProtocolError naming both versions."""
+    raw = bytes(frame[:32])
+    if raw == _TAG:
+        return PROTOCOL_VERSION
+    tag, sep, version = raw.partition(b"/")
+    if tag != PROTOCOL_TAG.encode() or not sep:
+        raise ProtocolError(BAD_PROTOCOL, f"not a {PROTOCOL_TAG} message (tag frame {raw[:16]!r})")
+    try:
+        peer_version = int(version)
+    except ValueError:
+        raise ProtocolError(BAD_PROTOCOL, f"bad protocol version in tag frame {raw!r}") from None
+    raise ProtocolError(
+        VERSION_MISMATCH,
+        f"protocol version mismatch: message speaks {PROTOCOL_TAG} version {peer_version}, "
+        f"this end speaks version {PROTOCOL_VERSION}",
+    )
+
+
+def array_spec(array: np.ndarray) -> tuple[ArraySpec, np.ndarray]:
+    """Describe `array` for the wire; returns the spec and the C-contiguous array to send."""
+    arr = np.ascontiguousarray(array)
+    return ArraySpec(dtype=arr.dtype.str, shape=arr.shape), arr
+
+
+def _buffer(frame: zmq.Frame | bytes | memoryview) -> memoryview:
+    return frame.buffer if isinstance(frame, zmq.Frame) else memoryview(frame)
+
+
+def decode_array(spec: ArraySpec, frame: zmq.Frame | bytes | memoryview) -> np.ndarray:
+    """The payload as a numpy array viewing the received buffer (zero copy, no allocation)."""
+    buf = _buffer(frame)
+    if buf.nbytes != spec.nbytes:
+        raise ProtocolError(
+            BAD_MESSAGE, f"payload is {buf.nbytes} bytes, header says {spec.nbytes} {spec}"
+        )
+    return np.frombuffer(buf, dtype=np.dtype(spec.dtype)).reshape(spec.shape)
+
+
+Part = bytes | memoryview | np.ndarray | zmq.Frame
+
+
+def encode(header: BaseModel, array: np.ndarray | None = None) -> list[Part]:
+    """Frames [tag, header JSON, (payload)] of one message; the payload is not copied."""
+    if array is None:
+        return [_TAG, header.model_dump_json(exclude_none=True).encode()]
+    spec, arr = array_spec(array)
+    header = header.model_copy(update={"array": spec})
+    return [_TAG, header.model_dump_json(exclude_none=True).encode(), arr]
+
+
+def encode_request(
+    command: str,
+    args: Mapping[str, Any] | None = None,
+    *,
+    request_id: str | None = None,
+    array: np.ndarray | None = None,
+    token: str | None = None,
+) -> tuple[str, list[Part]]:
+    """Build a request; returns (id, frames)."""
+    rid = request_id or new_request_id()
+    header = RequestHeader(id=rid, command=command, args=dict(args or {}), token=token)
+    return rid, encode(header, array)
+
+
+def encode_event(topic: str, data: Mapping[str, Any], *, seq: int = 0,
+                 array: np.ndarray | None = None) -> list[Part]:
+    """A PUB message: [topic, tag, header, (payload)]."""
+    return [topic.encode(), *encode(EventHeader(topic=topic, seq=seq, data=dict(data)), array)]
+
+
+def decode_event(frames: Sequence[zmq.Frame | bytes]) -> tuple[EventHeader, np.ndarray | None]:
+    """Parse a SUB-received message [topic, tag, header, (payload)]."""
+    if len(frames) not in (3, 4):
+        raise ProtocolError(BAD_MESSAGE, f"event has {len(frames)} frames, expected 3 or 4")
+    parse_tag(_buffer(frames[1]))
+    try:
+        header = EventHeader.model_validate_json(bytes(_buffer(frames[2])))
+    except ValidationError as exc:
+        raise ProtocolError(BAD_MESSAGE, f"bad event header: {_summary(exc)}") from None
+    return header, _payload(header.array, frames[3:])
+
+
+def _payload(spec: ArraySpec | None, rest: Sequence[zmq.Frame | bytes]) -> np.ndarray | None:
+    if spec is None:
+        if rest:
+            raise ProtocolError(BAD_MESSAGE, "payload frame without an array spec in the header")
+        return None
+    if not rest:
+        raise ProtocolError(BAD_MESSAGE, "header announces an array but no payload frame came")
+    return decode_array(spec, rest[0])
+
+
+def decode_server_message(
+    frames: Sequence[zmq.Frame | bytes],
+) -> tuple[AckHeader | ReplyHeader, np.ndarray | None]:
+    """Parse what a DEALER receives: [tag, header, (payload)] → (ack or reply, array)."""
+    if len(frames) not in (2, 3):
+        raise ProtocolError(BAD_MESSAGE, f"reply has {len(frames)} frames, expected 2 or 3")
+    parse_tag(_buffer(frames[0]))
+    try:
+        header = _SERVER_MESSAGE.validate_json(bytes(_buffer(frames[1])))
+    except ValidationError as exc:
+        raise ProtocolError(BAD_MESSAGE, f"bad reply header: {_summary(exc)}") from None
+    array = _payload(header.array, frames[2:]) if isinstance(header, ReplyHeader) else None
+    return header, array
+
+
+def _summary(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors()[:3]:
+        loc = ".".join(str(x) for x in err.get("loc", ())) or "header"
+        parts.append(f"{loc}: {err.get('msg')}")
+    return "; ".join(parts)
+
+
+def _guess_id(raw: bytes) -> str | None:
+    """Best-effort id of a message we reject, so the error reply can be matched."""
+    try:
+        obj = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    rid = obj.get("id") if isinstance(obj, dict) else None
+    return rid if isinstance(rid, str) and len(rid) <= 64 else None
+
+
+def configure_socket(sock: zmq.Socket[Any], *, max_message_bytes: int, hwm: int) -> None:
+    """Finite limits on every socket: max inbound frame size, high-water marks, no linger."""
+    sock.setsockopt(zmq.MAXMSGSIZE, int(max_message_bytes))
+    sock.setsockopt(zmq.SNDHWM, int(hwm))
+    sock.setsockopt(zmq.RCVHWM, int(hwm))
+    sock.setsockopt(zmq.LINGER, 0)
+
+
+# --------------------------------------------------------------------------------------------
+# Server side
+
+
+class CommandError(Exception):
+    """Raised by a handler to send a specific error code."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+@dataclass(frozen=True)
+class ServerRequest:
+    """What a handler receives."""
+
+    id: str
+    command: str
+    args: dict[str, Any]
+    array: np.ndarray | None = None
+    token: str | None = None
+
+
+@dataclass
+class Result:
+    """A handler's return value when it carries an array payload."""
+
+    value: Any = None
+    array: np.ndarray | None = None
+
+
+Handler = Callable[[ServerRequest], Awaitable[Any]]
+
+
+@dataclass(frozen=True)
+class Command:
+    """A handler plus an optional guess of its wall duration, announced in the ack."""
+
+    handler: Handler
+    eta_s: Callable[[ServerRequest], float | None] | None = None
+
+
+@dataclass
+class _Entry:
+    command: str
+    waiters: list[list[bytes]]          # reply envelopes to answer when the work ends
+    task: asyncio.Task[Any] | None = None
+    reply: list[Part] | None = None     # stored final reply (frames after the envelope)
+    nbytes: int = 0
+
+
+class RequestServer:
+    """ROUTER socket + handler table + bounded request memory: nothing runs twice."""
+
+    def __init__(
+        self,
+        socket: zmq.asyncio.Socket,
+        handlers: Mapping[str, Handler | Command],
+        *,
+        name: str,
+        memory_size: int = DEFAULT_REQUEST_MEMORY,
+        memory_bytes: int = DEFAULT_MEMORY_BYTES,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES,
+    ) -> None:
+        self.socket = socket
+        self.name = name
+        self.commands: dict[str, Command] = {
+            k: v if isinstance(v, Command) else Command(v) for k, v in handlers.items()
+        }
+        self.commands.setdefault("ping", Command(self._ping))
+        self.memory_size = memory_size
+        self.memory_bytes = memory_bytes
+        self.max_message_bytes = max_message_bytes
+        self.max_header_bytes = max_header_bytes
+        self.endpoint = socket.getsockopt_string(zmq.LAST_ENDPOINT) if socket else ""
+        self.drop_replies: Counter[str] = Counter()   # fault injection: lose N final replies
+        self.runs: Counter[str] = Counter()           # handler invocations per command
+        self._memory: OrderedDict[str, _Entry] = OrderedDict()
+        self._stored_bytes = 0
+        self.log = get_logger("instruments.wire.server", server=name, endpoint=self.endpoint)
+
+    @classmethod
+    def bind(
+        cls,
+        context: zmq.asyncio.Context,
+        endpoint: str,
+        handlers: Mapping[str, Handler | Command],
+        *,
+        name: str,
+        hwm: int = DEFAULT_HWM,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        **kwargs: Any,
+    ) -> RequestServer:
+        """Create a ROUTER with finite limits, bind it, and wrap it."""
+        sock = context.socket(zmq.ROUTER)
+        configure_socket(sock, max_message_bytes=max_message_bytes, hwm=hwm)
+        try:
+            sock.bind(endpoint)
+        except zmq.ZMQError as exc:
+            sock.close(0)
+            raise OSError(f"{name}: cannot bind {endpoint}: {exc}") from exc
+        return cls(sock, handlers, name=name, max_message_bytes=max_message_bytes, **kwargs)
+
+    async def _ping(self, req: ServerRequest) -> dict[str, Any]:
+        return {"server": self.name, "protocol": PROTOCOL_VERSION}
+
+    def in_progress(self, command: str | None = None) -> list[str]:
+        """Ids of requests still running (optionally of one command)."""
+        return [
+            rid for rid, e in self._memory.items()
+            if e.reply is None and (command is None or e.command == command)
+        ]
+
+    def cancel(self, request_id: str) -> bool:
+        """Cancel a running request; its waiters get an `aborted` error reply."""
+        entry = self._memory.get(request_id)
+        if entry is None or entry.task is None or entry.task.done():
+            return False
+        entry.task.cancel()
+        return True
+
+    async def serve(self) -> None:
+        """Receive and dispatch until cancelled; one bad message never stops the loop."""
+        try:
+            while True:
+                frames = await self.socket.recv_multipart(copy=False)
+                try:
+                    await self._dispatch(frames)
+                except zmq.ZMQError as exc:
+                    self.log.warning("send_failed", error=str(exc))
+                except Exception:  # a bug in dispatch must not take the server down
+                    self.log.exception("dispatch_failed")
+        finally:
+            for entry in list(self._memory.values()):
+                if entry.task is not None and not entry.task.done():
+                    entry.task.cancel()
+
+    async def close(self) -> None:
+        """Cancel running work and close the socket."""
+        for entry in list(self._memory.values()):
+            if entry.task is not None and not entry.task.done():
+                entry.task.cancel()
+        tasks = [e.task for e in self._memory.values() if e.task is not None]
+        if tasks:
+            await asyncio.wait(tasks, timeout=2.0)
+        self.socket.close(0)
+
+    async def _send(self, envelope: list[bytes], frames: list[Part]) -> None:
+        await self.socket.send_multipart([*envelope, *frames], copy=False)
+
+    async def _error(self, envelope: list[bytes], rid: str | None, code: str, message: str) -> None:
+        self.log.warning("request_rejected", request_id=rid, code=code, reason=message)
+        header = ReplyHeader(id=rid, ok=False, error=ErrorInfo(code=code, message=message))
+        await self._send(envelope, encode(header))
+
+    async def _dispatch(self, frames: list[zmq.Frame]) -> None:
+        # envelope = routing id (+ an empty delimiter if the peer sent one)
+        n_env = 2 if len(frames) > 1 and len(frames[1]) == 0 else 1
+        envelope = [f.bytes for f in frames[:n_env]]
+        body = frames[n_env:]
+        total = sum(len(f) for f in body)
+        header_raw = body[1].bytes if len(body) > 1 and len(body[1]) <= 65536 else b""
+        rid_guess = _guess_id(header_raw) if header_raw else None
+        if total > self.max_message_bytes:
+            await self._error(envelope, rid_guess, TOO_LARGE,
+                              f"message is {total} bytes, limit {self.max_message_bytes}")
+            return
+        if len(body) < 2 or len(body) > 3:
+            await self._error(envelope, rid_guess, BAD_MESSAGE,
+                              f"{len(body)} frames after the envelope, expected 2 or 3 "
+                              "([tag/version, JSON header, (payload)])")
+            return
+        try:
+            parse_tag(body[0].buffer)
+        except ProtocolError as exc:
+            await self._error(envelope, rid_guess, exc.code, exc.message)
+            return
+        if len(body[1]) > self.max_header_bytes:
+            await self._error(envelope, None, TOO_LARGE,
+                              f"header is {len(body[1])} bytes, limit {self.max_header_bytes}")
+            return
+        header_raw = body[1].bytes
+        try:
+            req = RequestHeader.model_validate_json(header_raw)
+        except ValidationError as exc:
+            await self._error(envelope, _guess_id(header_raw), BAD_MESSAGE,
+                              f"invalid request header: {_summary(exc)}")
+            return
+        try:
+            array = _payload(req.array, body[2:])
+        except ProtocolError as exc:
+            await self._error(envelope, req.id, exc.code, exc.message)
+            return
+        await self._accept(envelope, req, array)
+
+    async def _accept(self, envelope: list[bytes], req: RequestHeader,
+                      array: np.ndarray | None) -> None:
+        entry = self._memory.get(req.id)
+        if entry is not None:
+            if entry.command != req.command:
+                await self._error(envelope, req.id, ID_CONFLICT,
+                                  f"id {req.id} was already used for {entry.command!r}")
+                return
+            self.log.info("request_repeated", request_id=req.id, command=req.command,
+                          finished=entry.reply is not None)
+            if entry.reply is not None:
+                await self._send(envelope, entry.reply)   # answered from memory
+            else:
+                entry.waiters.append(envelope)
+                await self._send(envelope, encode(AckHeader(id=req.id, command=req.command)))
+            return
+        command = self.commands.get(req.command)
+        if command is None:
+            known = ", ".join(sorted(self.commands))
+            await self._error(envelope, req.id, UNKNOWN_COMMAND,
+                              f"unknown command {req.command!r} for {self.name} (known: {known})")
+            return
+        sreq = ServerRequest(id=req.id, command=req.command, args=req.args, array=array,
+                             token=req.token)
+        eta = None
+        if command.eta_s is not None:
+            with contextlib.suppress(Exception):
+                eta = command.eta_s(sreq)
+        entry = _Entry(command=req.command, waiters=[envelope])
+        self._memory[req.id] = entry
+        await self._send(envelope, encode(AckHeader(id=req.id, command=req.command, eta_s=eta)))
+        entry.task = asyncio.create_task(self._run(entry, command, sreq))
+
+    async def _run(self, entry: _Entry, command: Command, req: ServerRequest) -> None:
+        log = self.log.bind(request_id=req.id, command=req.command)
+        self.runs[req.command] += 1
+        try:
+            value = await command.handler(req)
+            if isinstance(value, Result):
+                frames = encode(ReplyHeader(id=req.id, ok=True, result=value.value), value.array)
+            else:
+                frames = encode(ReplyHeader(id=req.id, ok=True, result=value))
+            log.debug("request_done")
+        except asyncio.CancelledError:
+            frames = encode(ReplyHeader(id=req.id, ok=False, error=ErrorInfo(
+                code=ABORTED, message=f"{req.command} aborted")))
+            log.info("request_aborted")
+        except CommandError as exc:
+            frames = encode(ReplyHeader(id=req.id, ok=False,
+                                        error=ErrorInfo(code=exc.code, message=exc.message)))
+            log.warning("request_failed", code=exc.code, reason=exc.message)
+        except (ValueError, TypeError, ValidationError) as exc:
+            msg = _summary(exc) if isinstance(exc, ValidationError) else str(exc)
+            frames = encode(ReplyHeader(id=req.id, ok=False,
+                                        error=ErrorInfo(code=INVALID_ARGUMENT, message=msg)))
+            log.warning("request_invalid", reason=msg)
+        except Exception as exc:
+            frames = encode(ReplyHeader(id=req.id, ok=False, error=ErrorInfo(
+                code=INTERNAL, message=f"{type(exc).__name__}: {exc}")))
+            log.exception("request_crashed")
+        entry.reply = frames
+        entry.task = None
+        entry.nbytes = sum(_nbytes(f) for f in frames)
+        self._stored_bytes += entry.nbytes
+        waiters, entry.waiters = entry.waiters, []
+        if self.drop_replies[req.command] > 0:
+            self.drop_replies[req.command] -= 1
+            log.warning("reply_dropped_by_fault_injection")
+        else:
+            for env in waiters:
+                try:
+                    await self._send(env, frames)
+                except zmq.ZMQError as exc:
+                    log.warning("send_failed", error=str(exc))
+        self._evict()
+
+    def _evict(self) -> None:
+        """Forget the oldest finished requests beyond the count and byte budgets."""
+        while len(self._memory) > self.memory_size or self._stored_bytes > self.memory_bytes:
+            victim = next((k for k, e in self._memory.items() if e.reply is not None), None)
+            if victim is None:
+                return
+            self._stored_bytes -= self._memory.pop(victim).nbytes
+
+
+def _nbytes(part: Part) -> int:
+    if isinstance(part, np.ndarray):
+        return int(part.nbytes)
+    if isinstance(part, zmq.Frame):
+        return len(part)
+    return memoryview(part).nbytes
+
+
+# --------------------------------------------------------------------------------------------
+# Client side
+
+
+@dataclass
+class Reply:
+    """A successful final reply."""
+
+    id: str
+    result: Any
+    array: np.ndarray | None = None
+    attempts: int = 1
+
+
+@dataclass
+class _Pending:
+    reply: asyncio.Future[tuple[ReplyHeader, np.ndarray | None]]
+    ack: asyncio.Future[float | None]
+    ack_time: float = 0.0
+    acked_ever: bool = False
+
+
+class RequestClient:
+    """DEALER client: timeout on every call, lazy-pirate rebuild, re-send under the same id."""
+
+    def __init__(
+        self,
+        endpoint: str,
+        *,
+        name: str,
+        timeout_s: float = 5.0,
+        retries: int = 2,
+        context: zmq.asyncio.Context | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        hwm: int = DEFAULT_HWM,
+        token: str | None = None,
+    ) -> None:
+        self.endpoint = endpoint
+        self.name = name
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.context = context or zmq.asyncio.Context.instance()
+        self.max_message_bytes = max_message_bytes
+        self.hwm = hwm
+        self.token = token
+        self.rebuilds = 0
+        self._socket: zmq.asyncio.Socket | None = None
+        self._reader: asyncio.Task[None] | None = None
+        self._pending: dict[str, _Pending] = {}
+        self.log = get_logger("instruments.wire.client", driver=name, endpoint=endpoint)
+
+    def _ensure(self) -> zmq.asyncio.Socket:
+        if self._socket is None:
+            sock = self.context.socket(zmq.DEALER)
+            configure_socket(sock, max_message_bytes=self.max_message_bytes, hwm=self.hwm)
+            sock.connect(self.endpoint)
+            self._socket = sock
+            self._reader = asyncio.create_task(self._read(sock))
+        return self._socket
+
+    async def _read(self, sock: zmq.asyncio.Socket) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            frames = await sock.recv_multipart(copy=False)
+            try:
+                header, array = decode_server_message(frames)
+            except ProtocolError as exc:
+                self.log.warning("bad_reply", code=exc.code, reason=exc.message)
+                continue
+            pending = self._pending.get(header.id) if header.id else None
+            if pending is None:
+                # a late answer to an attempt we gave up on, or an unmatched error reply
+                self.log.debug("unmatched_reply", request_id=header.id, kind=header.kind)
+                continue
+            if isinstance(header, AckHeader):
+                if not pending.ack.done():
+                    pending.ack_time = loop.time()
+                    pending.acked_ever = True
+                    pending.ack.set_result(header.eta_s)
+            elif not pending.reply.done():
+                pending.acked_ever = True
+                pending.reply.set_result((header, array))
+
+    def rebuild(self) -> None:
+        """Drop the socket (and anything queued in it); the next call connects afresh."""
+        if self._reader is not None:
+            self._reader.cancel()
+            self._reader = None
+        if self._socket is not None:
+            self._socket.close(0)
+            self._socket = None
+            self.rebuilds += 1
+
+    def close(self) -> None:
+        """Close the socket; pending calls time out."""
+        self.rebuild()
+
+    async def request(
+        self,
+        command: str,
+        args: Mapping[str, Any] | None = None,
+        *,
+        array: np.ndarray | None = None,
+        request_id: str | None = None,
+        timeout_s: float | None = None,
+        retries: int | None = None,
+    ) -> Reply:
+        """Send one request and await its final reply, re-sending under the same id on timeout.
+
+        Each attempt waits `timeout_s` for the ack and then `eta_s + timeout_s` for the reply.
+        Raises InstrumentTimeout, RemoteError (InstrumentAborted for `aborted`) or
+        ProtocolError.
+        """
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        attempts = 1 + (self.retries if retries is None else retries)
+        rid, frames = encode_request(command, args, request_id=request_id, array=array,
+                                     token=self.token)
+        loop = asyncio.get_running_loop()
+        acked = False
+        try:
+            for attempt in range(1, attempts + 1):
+                pending = _Pending(reply=loop.create_future(), ack=loop.create_future())
+                self._pending[rid] = pending
+                sock = self._ensure()
+                try:
+                    await asyncio.wait_for(sock.send_multipart(frames, copy=False), timeout)
+                except TimeoutError:
+                    got = None
+                else:
+                    got = await self._await_reply(pending, timeout)
+                acked = acked or pending.acked_ever
+                if got is not None:
+                    header, payload = got
+                    if header.ok:
+                        return Reply(id=rid, result=header.result, array=payload,
+                                     attempts=attempt)
+                    assert header.error is not None
+                    cls = InstrumentAborted if header.error.code == ABORTED else RemoteError
+                    raise cls(self.name, self.endpoint, command, header.error.code,
+                              header.error.message)
+                self.log.warning("request_timeout", request_id=rid, command=command,
+                                 attempt=attempt, attempts=attempts, acked=pending.acked_ever)
+                self.rebuild()   # lazy pirate: a stuck socket never wedges the caller
+            raise InstrumentTimeout(self.name, self.endpoint, command, timeout,
+                                    attempts=attempts, acked=acked)
+        finally:
+            self._pending.pop(rid, None)
+
+    async def _await_reply(
+        self, pending: _Pending, timeout_s: float
+    ) -> tuple[ReplyHeader, np.ndarray | None] | None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        extended = False
+        while True:
+            if pending.reply.done():
+                return pending.reply.result()
+            if pending.ack.done() and not extended:
+                extended = True
+                eta = pending.ack.result() or 0.0
+                deadline = max(deadline, pending.ack_time + eta + timeout_s)
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                return None
+            waits = {pending.reply} if extended else {pending.reply, pending.ack}
+            await asyncio.wait(waits, timeout=remaining, return_when=asyncio.FIRST_COMPLETED)

@@ -1,0 +1,357 @@
+"""Wire protocol: framing, validation, request memory and the lazy-pirate client, in-process."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import uuid
+from collections.abc import AsyncIterator
+from typing import Any
+
+import numpy as np
+import pytest
+import zmq
+import zmq.asyncio
+
+from instruments import wire
+from instruments.errors import InstrumentTimeout, ProtocolError, RemoteError
+from instruments.wire import (
+    ArraySpec,
+    Command,
+    CommandError,
+    RequestClient,
+    RequestHeader,
+    RequestServer,
+    Result,
+    ServerRequest,
+)
+
+pytestmark = pytest.mark.timeout(30)
+
+
+# ------------------------------------------------------------------------------ framing
+
+
+def test_array_round_trip_keeps_dtype_shape_and_byte_order() -> None:
+    big = np.arange(12, dtype=">i4").reshape(3, 4)
+    rid, frames = wire.encode_request("put", {"a": 1}, array=big)
+    header = RequestHeader.model_validate_json(frames[1])
+    assert header.id == rid and header.array is not None
+    assert header.array.dtype == ">i4" and header.array.shape == (3, 4)
+    payload = bytes(memoryview(frames[2]).cast("B"))
+    out = wire.decode_array(header.array, payload)
+    assert out.dtype == np.dtype(">i4")
+    np.testing.assert_array_equal(out, big)
+
+
+def test_decode_array_is_a_view_on_the_zmq_frame() -> None:
+    arr = np.random.default_rng(0).random((64, 64), dtype=np.float32)
+    spec, _ = wire.array_spec(arr)
+    frame = zmq.Frame(arr.tobytes())
+    out = wire.decode_array(spec, frame)
+    assert not out.flags.owndata
+    assert np.shares_memory(out, np.frombuffer(frame.buffer, np.uint8))
+    np.testing.assert_array_equal(out, arr)
+
+
+def test_payload_length_must_match_spec() -> None:
+    spec = ArraySpec(dtype="<f4", shape=(2, 2))
+    with pytest.raises(ProtocolError) as err:
+        wire.decode_array(spec, b"\x00" * 15)
+    assert err.value.code == wire.BAD_MESSAGE
+
+
+@pytest.mark.parametrize("dtype", ["O", "V8", "[('a','<f4')]", "nonsense"])
+def test_only_plain_dtypes_allowed(dtype: str) -> None:
+    with pytest.raises(ValueError):
+        ArraySpec(dtype=dtype, shape=(1,))
+
+
+def test_version_mismatch_names_both_versions() -> None:
+    with pytest.raises(ProtocolError) as err:
+        wire.parse_tag(b"QACITS/7")
+    assert err.value.code == wire.VERSION_MISMATCH
+    assert "version 7" in err.value.message and f"version {wire.PROTOCOL_VERSION}" in str(err.value)
+    with pytest.raises(ProtocolError) as err:
+        wire.parse_tag(b"HTTP/1.1")
+    assert err.value.code == wire.BAD_PROTOCOL
+
+
+def test_request_header_rejects_bad_id_and_extra_keys() -> None:
+    with pytest.raises(ValueError):
+        RequestHeader(id="not-a-uuid", command="ping")
+    with pytest.raises(ValueError):
+        RequestHeader.model_validate({"id": str(uuid.uuid4()), "command": "ping", "x": 1})
+
+
+def test_event_round_trip() -> None:
+    frames = wire.encode_event("qacits.estimate.", {"tt_lod": [0.1, -0.2]}, seq=3,
+                               array=np.ones(3, np.float64))
+    raw = [bytes(memoryview(f).cast("B")) if isinstance(f, np.ndarray) else f for f in frames]
+    header, arr = wire.decode_event(raw)
+    assert raw[0] == b"qacits.estimate." and header.seq == 3
+    assert header.data == {"tt_lod": [0.1, -0.2]} and arr is not None and arr.sum() == 3
+
+
+# ------------------------------------------------------------------------------ server/client
+
+
+class Harness:
+    """A RequestServer on inproc:// with a few handlers, and helpers to talk to it."""
+
+    def __init__(self, ctx: zmq.asyncio.Context, endpoint: str, **kwargs: Any) -> None:
+        self.ctx = ctx
+        self.endpoint = endpoint
+        self.release = asyncio.Event()
+        self.calls: list[str] = []
+        handlers = {
+            "echo": self.echo,
+            "slow": Command(self.slow, eta_s=lambda r: 0.0),
+            "fail": self.fail,
+            "bad_arg": self.bad_arg,
+            "crash": self.crash,
+        }
+        self.server = RequestServer.bind(ctx, endpoint, handlers, name="test", **kwargs)
+        self.task = asyncio.create_task(self.server.serve())
+
+    async def echo(self, req: ServerRequest) -> Any:
+        self.calls.append(req.id)
+        if req.array is not None:
+            return Result({"sum": float(req.array.sum())}, req.array * 2)
+        return {"args": req.args}
+
+    async def slow(self, req: ServerRequest) -> Any:
+        self.calls.append(req.id)
+        await self.release.wait()
+        return {"done": True}
+
+    async def fail(self, req: ServerRequest) -> Any:
+        raise CommandError("busy", "try later")
+
+    async def bad_arg(self, req: ServerRequest) -> Any:
+        raise ValueError("itime_s must be > 0")
+
+    async def crash(self, req: ServerRequest) -> Any:
+        raise RuntimeError("boom")
+
+    def raw(self) -> zmq.asyncio.Socket:
+        sock = self.ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(self.endpoint)
+        return sock
+
+    async def close(self) -> None:
+        self.task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await self.task
+        await self.server.close()
+
+
+@pytest.fixture
+async def ctx() -> AsyncIterator[zmq.asyncio.Context]:
+    context = zmq.asyncio.Context()
+    yield context
+    context.destroy(linger=0)
+
+
+@pytest.fixture
+async def harness(ctx: zmq.asyncio.Context) -> AsyncIterator[Harness]:
+    h = Harness(ctx, f"inproc://wire-{uuid.uuid4()}", memory_size=4,
+                max_message_bytes=1 << 20, max_header_bytes=4096)
+    yield h
+    await h.close()
+
+
+async def recv(sock: zmq.asyncio.Socket) -> tuple[Any, np.ndarray | None]:
+    frames = await asyncio.wait_for(sock.recv_multipart(copy=False), 5)
+    return wire.decode_server_message(frames)
+
+
+async def test_ack_then_reply_and_zero_copy_array(harness: Harness, ctx: zmq.asyncio.Context
+                                                  ) -> None:
+    client = RequestClient(harness.endpoint, name="cli", context=ctx, timeout_s=2)
+    arr = np.arange(16, dtype=np.float32).reshape(4, 4)
+    reply = await client.request("echo", array=arr)
+    assert reply.result == {"sum": float(arr.sum())}
+    assert reply.array is not None and not reply.array.flags.owndata
+    np.testing.assert_array_equal(reply.array, arr * 2)
+    raw = harness.raw()
+    rid, frames = wire.encode_request("echo", {"x": 1})
+    await raw.send_multipart(frames)
+    ack, _ = await recv(raw)
+    final, _ = await recv(raw)
+    assert (ack.kind, ack.id) == ("ack", rid)
+    assert (final.kind, final.ok, final.result) == ("reply", True, {"args": {"x": 1}})
+    client.close()
+    raw.close()
+
+
+async def test_repeated_finished_id_is_answered_from_memory(harness: Harness) -> None:
+    raw = harness.raw()
+    rid, frames = wire.encode_request("echo", {"n": 1})
+    await raw.send_multipart(frames)
+    await recv(raw)
+    first, _ = await recv(raw)
+    await raw.send_multipart(frames)
+    again, _ = await recv(raw)
+    assert again.kind == "reply" and again.result == first.result
+    assert harness.calls == [rid]
+    raw.close()
+
+
+async def test_repeated_in_progress_id_gets_the_reply_when_work_ends(harness: Harness) -> None:
+    a, b = harness.raw(), harness.raw()
+    rid, frames = wire.encode_request("slow")
+    await a.send_multipart(frames)
+    assert (await recv(a))[0].kind == "ack"
+    await b.send_multipart(frames)   # e.g. a rebuilt socket re-sending the same id
+    assert (await recv(b))[0].kind == "ack"
+    harness.release.set()
+    ra, _ = await recv(a)
+    rb, _ = await recv(b)
+    assert ra.ok and rb.ok and ra.result == rb.result == {"done": True}
+    assert harness.calls == [rid] and harness.server.runs["slow"] == 1
+    a.close()
+    b.close()
+
+
+async def test_same_id_other_command_is_refused(harness: Harness) -> None:
+    raw = harness.raw()
+    rid, frames = wire.encode_request("echo")
+    await raw.send_multipart(frames)
+    await recv(raw)
+    await recv(raw)
+    _, frames2 = wire.encode_request("fail", request_id=rid)
+    await raw.send_multipart(frames2)
+    reply, _ = await recv(raw)
+    assert not reply.ok and reply.error.code == wire.ID_CONFLICT
+    raw.close()
+
+
+async def test_memory_is_bounded(harness: Harness, ctx: zmq.asyncio.Context) -> None:
+    client = RequestClient(harness.endpoint, name="cli", context=ctx, timeout_s=2)
+    first = await client.request("echo")
+    for _ in range(6):
+        await client.request("echo")
+    assert len(harness.server._memory) <= 4
+    again = await client.request("echo", request_id=first.id)   # forgotten: runs again
+    assert again.result == first.result and harness.calls.count(first.id) == 2
+    client.close()
+
+
+@pytest.mark.parametrize(
+    ("frames", "code"),
+    [
+        ([b"QACITS/1"], wire.BAD_MESSAGE),
+        ([b"QACITS/1", b"{not json"], wire.BAD_MESSAGE),
+        ([b"QACITS/1", b'{"id": "x", "command": "echo"}'], wire.BAD_MESSAGE),
+        ([b"NOPE/1", b"{}"], wire.BAD_PROTOCOL),
+        ([b"QACITS/1", b"{}", b"", b""], wire.BAD_MESSAGE),
+    ],
+)
+async def test_malformed_messages_get_error_replies(harness: Harness, frames: list[bytes],
+                                                    code: str) -> None:
+    raw = harness.raw()
+    await raw.send_multipart(frames)
+    reply, _ = await recv(raw)
+    assert reply.kind == "reply" and not reply.ok and reply.error.code == code
+    raw.close()
+    assert not harness.task.done()
+
+
+async def test_wrong_version_reply_names_both_versions_and_keeps_id(harness: Harness) -> None:
+    raw = harness.raw()
+    rid, frames = wire.encode_request("echo")
+    await raw.send_multipart([b"QACITS/99", frames[1]])
+    reply, _ = await recv(raw)
+    assert reply.id == rid and reply.error.code == wire.VERSION_MISMATCH
+    assert "99" in reply.error.message and f"version {wire.PROTOCOL_VERSION}" in reply.error.message
+    raw.close()
+
+
+async def test_payload_not_matching_header_is_refused(harness: Harness) -> None:
+    raw = harness.raw()
+    rid = str(uuid.uuid4())
+    header = {"id": rid, "command": "echo", "array": {"dtype": "<f4", "shape": [4]}}
+    await raw.send_multipart([b"QACITS/1", json.dumps(header).encode(), b"\x00" * 3])
+    reply, _ = await recv(raw)
+    assert reply.id == rid and reply.error.code == wire.BAD_MESSAGE
+    raw.close()
+
+
+async def test_oversized_header_and_message_are_refused(harness: Harness) -> None:
+    raw = harness.raw()
+    _, frames = wire.encode_request("echo", {"blob": "x" * 8000})   # header > 4096
+    await raw.send_multipart(frames)
+    reply, _ = await recv(raw)
+    assert reply.error.code == wire.TOO_LARGE
+    big = np.zeros(300_000, np.float32)                              # 1.2 MB > 1 MiB total
+    _, frames = wire.encode_request("echo", array=big)
+    await raw.send_multipart([*frames[:2], big[:150000], big[150000:]])
+    reply, _ = await recv(raw)
+    assert reply.error.code == wire.TOO_LARGE
+    _rid, frames = wire.encode_request("echo")
+    await raw.send_multipart(frames)
+    assert (await recv(raw))[0].kind == "ack"   # still serving
+    raw.close()
+
+
+@pytest.mark.parametrize(
+    ("command", "code"),
+    [("nosuch", wire.UNKNOWN_COMMAND), ("fail", "busy"), ("bad_arg", wire.INVALID_ARGUMENT),
+     ("crash", wire.INTERNAL)],
+)
+async def test_errors_become_remote_errors(harness: Harness, ctx: zmq.asyncio.Context,
+                                           command: str, code: str) -> None:
+    client = RequestClient(harness.endpoint, name="cli", context=ctx, timeout_s=2)
+    with pytest.raises(RemoteError) as err:
+        await client.request(command)
+    assert err.value.code == code and command in str(err.value) and "cli" in str(err.value)
+    assert (await client.request("ping")).result["server"] == "test"
+    client.close()
+
+
+async def test_cancel_running_request_replies_aborted(harness: Harness,
+                                                      ctx: zmq.asyncio.Context) -> None:
+    client = RequestClient(harness.endpoint, name="cli", context=ctx, timeout_s=2)
+    task = asyncio.create_task(client.request("slow"))
+    while not harness.server.in_progress("slow"):
+        await asyncio.sleep(0.001)
+    assert harness.server.cancel(harness.server.in_progress("slow")[0])
+    with pytest.raises(RemoteError) as err:
+        await asyncio.wait_for(task, 5)
+    assert err.value.code == wire.ABORTED
+    client.close()
+
+
+async def test_timeout_names_driver_endpoint_command_and_rebuilds(ctx: zmq.asyncio.Context
+                                                                  ) -> None:
+    client = RequestClient("tcp://127.0.0.1:9", name="camera", context=ctx, timeout_s=0.05,
+                           retries=2)
+    with pytest.raises(InstrumentTimeout) as err:
+        await client.request("status")
+    msg = str(err.value)
+    assert "camera" in msg and "tcp://127.0.0.1:9" in msg and "'status'" in msg
+    assert "no acknowledgement" in msg and err.value.attempts == 3 and not err.value.acked
+    assert client.rebuilds == 3
+    client.close()
+
+
+async def test_lost_reply_is_recovered_by_resend_with_same_id(harness: Harness,
+                                                              ctx: zmq.asyncio.Context) -> None:
+    harness.server.drop_replies["echo"] = 1
+    client = RequestClient(harness.endpoint, name="cli", context=ctx, timeout_s=0.2, retries=2)
+    reply = await client.request("echo", {"k": 5})
+    assert reply.attempts == 2 and reply.result == {"args": {"k": 5}}
+    assert harness.calls == [reply.id]        # ran once; the re-send was answered from memory
+    client.close()
+
+
+async def test_acked_but_slow_reports_acked(harness: Harness, ctx: zmq.asyncio.Context) -> None:
+    client = RequestClient(harness.endpoint, name="cli", context=ctx, timeout_s=0.1, retries=1)
+    with pytest.raises(InstrumentTimeout) as err:
+        await client.request("slow")
+    assert err.value.acked and "acknowledged" in str(err.value)
+    assert harness.server.runs["slow"] == 1   # the re-send joined the running request
+    harness.release.set()
+    client.close()
