@@ -1,0 +1,322 @@
+"""NIRC2 at L′: star photon rate, sky and vortex glow, photon and read noise, coadds, saturation."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any, Self
+
+import numpy as np
+
+__all__ = [
+    "MIN_ITIME_S",
+    "SAMPMODES",
+    "SUBARRAY_SIZES",
+    "Detector",
+    "DetectorConfig",
+    "star_photon_rate",
+    "subarray_origin",
+]
+
+# NIRC2 minimum integration time per coadd by (square) sub-array size.
+MIN_ITIME_S: dict[int, float] = {1024: 0.18, 512: 0.05, 256: 0.02, 128: 0.005}
+SUBARRAY_SIZES: tuple[int, ...] = (128, 256, 512, 1024)
+# NIRC2 sampling modes: 2 = CDS (one read pair), 3 = MCDS (N read pairs), 4 = up-the-ramp.
+SAMPMODES: tuple[int, ...] = (2, 3, 4)
+
+_H_CGS = 6.62607015e-27  # erg s
+_C_CGS = 2.99792458e10  # cm / s
+
+
+def star_photon_rate(
+    lp_mag: float,
+    throughput: float = 0.3,
+    *,
+    zero_point_erg_cm2_s_um: float = 5.34e-8,
+    wavelength_um: float = 3.776,
+    bandwidth_um: float = 0.7,
+    area_m2: float = 76.0,
+) -> float:
+    """Detected photo-electrons per second from a star of L′ magnitude lp_mag (whole PSF)."""
+    if not 0.0 < throughput <= 1.0:
+        raise ValueError(f"throughput must be within (0, 1] (got {throughput})")
+    flux = zero_point_erg_cm2_s_um * 10.0 ** (-0.4 * lp_mag) * bandwidth_um  # erg / cm² / s
+    photon_erg = _H_CGS * _C_CGS / (wavelength_um * 1e-4)
+    return flux * area_m2 * 1e4 / photon_erg * throughput
+
+
+def subarray_origin(size: int, full_frame_px: int = 1024,
+                    center_px: tuple[float, float] | None = None) -> tuple[int, int]:
+    """Full-frame origin (x0, y0) of a size-px sub-array, centred on the detector by default."""
+    if center_px is None:
+        o = (full_frame_px - size) // 2
+        return o, o
+    x0 = round(center_px[0] - (size - 1) / 2.0)
+    y0 = round(center_px[1] - (size - 1) / 2.0)
+    return (min(max(x0, 0), full_frame_px - size), min(max(y0, 0), full_frame_px - size))
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """NIRC2 detector numbers (defaults: PHYSICS.md). Build from a TOML table with from_dict."""
+
+    gain_e_per_dn: float = 4.0
+    read_noise_e: float = 80.0          # CDS (one read pair), per coadd
+    mcds_reads: int = 8                 # read pairs for sampmode 3/4 (noise / sqrt(reads))
+    dark_e_per_s: float = 0.05
+    sky_e_per_s_px: float = 3.0e4
+    saturation_dn: float = 10000.0      # per coadd: a coadd never reads more
+    linear_limit_dn: float = 5000.0     # exactly linear below this (per coadd)
+    nonlinearity_at_saturation: float = 0.03  # fractional deficit at saturation_dn (quadratic)
+    full_frame_px: int = 1024
+    glow_sigma_px: float = 12.0         # vortex-centre glow: Gaussian sigma
+    glow_contrast: float = 0.03         # peak of the glow relative to the sky level
+    glow_center_full_px: tuple[float, float] = (542.0, 497.0)
+    bad_pixel_fraction: float = 0.002   # hot + dead
+    hot_fraction: float = 0.5           # of the bad pixels, the hot ones
+    hot_rate_min_e_per_s: float = 1.0e4
+    hot_rate_max_e_per_s: float = 1.0e6
+    dead_response: float = 0.0          # response of dead pixels (0: they read only noise)
+    prnu_rms: float = 0.0               # pixel response non-uniformity (0: flat-fielded)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "glow_center_full_px",
+                           tuple(float(v) for v in self.glow_center_full_px))
+        if self.gain_e_per_dn <= 0:
+            raise ValueError(f"gain_e_per_dn must be > 0 (got {self.gain_e_per_dn})")
+        if self.read_noise_e < 0 or self.dark_e_per_s < 0 or self.sky_e_per_s_px < 0:
+            raise ValueError("read_noise_e, dark_e_per_s and sky_e_per_s_px must be >= 0")
+        if self.mcds_reads < 1:
+            raise ValueError(f"mcds_reads must be >= 1 (got {self.mcds_reads})")
+        if not 0 < self.linear_limit_dn < self.saturation_dn:
+            raise ValueError("need 0 < linear_limit_dn < saturation_dn")
+        span = self.saturation_dn - self.linear_limit_dn
+        if not 0.0 <= self.nonlinearity_at_saturation <= span / (4.0 * self.saturation_dn):
+            raise ValueError(
+                "nonlinearity_at_saturation must be within 0 and "
+                f"{span / (4.0 * self.saturation_dn):.3g} for a monotonic response"
+            )
+        if not 0.0 <= self.bad_pixel_fraction <= 0.1 or not 0.0 <= self.hot_fraction <= 1.0:
+            raise ValueError("bad_pixel_fraction must be within 0-0.1, hot_fraction within 0-1")
+        if self.full_frame_px not in SUBARRAY_SIZES:
+            raise ValueError(f"full_frame_px must be one of {SUBARRAY_SIZES}")
+        if self.glow_sigma_px <= 0 or self.glow_contrast < 0:
+            raise ValueError("glow_sigma_px must be > 0 and glow_contrast >= 0")
+
+    @classmethod
+    def from_dict(cls, params: Mapping[str, Any]) -> Self:
+        """Build from a mapping (e.g. a TOML table); unknown keys raise ValueError."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(params) - known
+        if unknown:
+            raise ValueError(
+                f"unknown detector settings {sorted(unknown)}; allowed {sorted(known)}"
+            )
+        return cls(**dict(params))
+
+
+class Detector:
+    """The NIRC2 InSb array: reads an expected photo-electron rate into a coadded DN frame.
+
+    Per coadd the pixel collects Poisson(rate·itime) electrons (rate = response·(sky + star)
+    + dark + hot-pixel current), the charge is converted to DN (gain) and bent by the
+    non-linearity f(x) = x - δ·sat·((x - x_lin)/(sat - x_lin))² above x_lin, clipped at
+    saturation_dn; read noise (read_noise_e / sqrt(read pairs)) is added per coadd; coadds are
+    summed (NIRC2 returns the sum). Fast path: for pixels whose per-coadd level stays below
+    x_lin the sum of coadds is one Poisson draw of the summed mean; between x_lin and
+    saturation the non-linearity is applied to the coadd-mean level of that draw (error of
+    order δ·var/(sat·x), negligible); pixels that may saturate in some coadds are drawn coadd
+    by coadd; pixels saturated in every coadd read coadds·saturation_dn. The read noise of N
+    coadds is one Gaussian of sqrt(N)·σ.
+    """
+
+    def __init__(self, config: DetectorConfig | None = None) -> None:
+        self.config = config or DetectorConfig()
+        c = self.config
+        n = c.full_frame_px
+        rng = np.random.default_rng([c.seed, 0xDE7])
+        u = rng.random((n, n))
+        bad = u < c.bad_pixel_fraction
+        hot = u < c.bad_pixel_fraction * c.hot_fraction
+        self._hot = hot
+        self._dead = bad & ~hot
+        self._bad = bad
+        lo, hi = math.log(c.hot_rate_min_e_per_s), math.log(c.hot_rate_max_e_per_s)
+        self._extra_rate = np.zeros((n, n))
+        self._extra_rate[hot] = np.exp(rng.uniform(lo, hi, int(hot.sum())))
+        response = np.ones((n, n))
+        if c.prnu_rms > 0:
+            response = np.clip(1.0 + rng.normal(0.0, c.prnu_rms, (n, n)), 0.0, None)
+        response[self._dead] = c.dead_response
+        self._response = response
+        for a in (self._hot, self._dead, self._bad, self._extra_rate, self._response):
+            a.setflags(write=False)
+        span = c.saturation_dn - c.linear_limit_dn
+        k = c.nonlinearity_at_saturation * c.saturation_dn / span**2
+        # true per-coadd level (DN) at which the bent response reaches saturation_dn
+        self._nl_k = k
+        if k > 0:
+            self._x_clip = c.linear_limit_dn + (1.0 - math.sqrt(1.0 - 4.0 * k * span)) / (2.0 * k)
+        else:
+            self._x_clip = c.saturation_dn
+
+    # ---- maps ------------------------------------------------------------------------------
+
+    @property
+    def bad_pixel_map(self) -> np.ndarray:
+        """Bad pixels (hot | dead), bool (full_frame_px, full_frame_px), fixed for the seed."""
+        return self._bad
+
+    @property
+    def hot_pixel_map(self) -> np.ndarray:
+        """Hot pixels (high dark current), bool, full frame."""
+        return self._hot
+
+    @property
+    def dead_pixel_map(self) -> np.ndarray:
+        """Dead pixels (response dead_response, read ≈ 0), bool, full frame."""
+        return self._dead
+
+    def bad_pixels(self, size: int, origin_px: tuple[int, int] | None = None) -> np.ndarray:
+        """The bad-pixel map cut to a sub-array."""
+        x0, y0 = self._origin(size, origin_px)
+        return self._bad[y0:y0 + size, x0:x0 + size]
+
+    # ---- validation ------------------------------------------------------------------------
+
+    @staticmethod
+    def min_itime_s(subarray: int) -> float:
+        """Minimum integration time per coadd (s) for a sub-array size."""
+        if subarray not in MIN_ITIME_S:
+            raise ValueError(f"sub-array must be one of {SUBARRAY_SIZES} px (got {subarray})")
+        return MIN_ITIME_S[subarray]
+
+    def read_pairs(self, sampmode: int, reads: int | None = None) -> int:
+        """Number of read pairs for a sampling mode (CDS: 1; MCDS/UTR: reads or mcds_reads)."""
+        if sampmode not in SAMPMODES:
+            raise ValueError(f"sampmode must be one of {SAMPMODES} (2 = CDS, 3 = MCDS, 4 = UTR)"
+                             f" (got {sampmode})")
+        if sampmode == 2:
+            return 1
+        n = self.config.mcds_reads if reads is None else int(reads)
+        if n < 1:
+            raise ValueError(f"reads must be >= 1 (got {reads})")
+        return n
+
+    def read_noise_e(self, sampmode: int = 2, reads: int | None = None) -> float:
+        """Effective read noise per coadd (e-) for a sampling mode."""
+        return self.config.read_noise_e / math.sqrt(self.read_pairs(sampmode, reads))
+
+    def validate(self, itime_s: float, coadds: int, subarray: int, sampmode: int = 2,
+                 origin_px: tuple[int, int] | None = None) -> None:
+        """Raise ValueError with a clear message if NIRC2 could not take these settings."""
+        tmin = self.min_itime_s(subarray)
+        if not itime_s >= tmin:
+            raise ValueError(f"itime {itime_s} s is below the minimum {tmin} s for a "
+                             f"{subarray} px sub-array")
+        if int(coadds) != coadds or coadds < 1:
+            raise ValueError(f"coadds must be an integer >= 1 (got {coadds})")
+        self.read_pairs(sampmode)
+        self._origin(subarray, origin_px)
+
+    def _origin(self, size: int, origin_px: tuple[int, int] | None) -> tuple[int, int]:
+        n = self.config.full_frame_px
+        if origin_px is None:
+            return subarray_origin(size, n)
+        x0, y0 = int(origin_px[0]), int(origin_px[1])
+        if not (0 <= x0 <= n - size and 0 <= y0 <= n - size):
+            raise ValueError(f"sub-array of {size} px at origin {origin_px} falls outside the "
+                             f"{n} px detector")
+        return x0, y0
+
+    # ---- sky -------------------------------------------------------------------------------
+
+    def sky_rate(self, shape: int | tuple[int, int], origin: tuple[int, int] | None = None,
+                 vortex_center_full_px: tuple[float, float] | None = None,
+                 glow: bool = True) -> np.ndarray:
+        """Sky background rate (e-/s/px) on a sub-array, with the vortex-centre glow if asked."""
+        h, w = (shape, shape) if isinstance(shape, int) else shape
+        c = self.config
+        n = c.full_frame_px
+        x0, y0 = ((n - w) // 2, (n - h) // 2) if origin is None else origin
+        rate = np.full((h, w), c.sky_e_per_s_px)
+        if glow and c.glow_contrast > 0:
+            cx, cy = vortex_center_full_px or c.glow_center_full_px
+            gx = np.exp(-0.5 * ((np.arange(w) + x0 - cx) / c.glow_sigma_px) ** 2)
+            gy = np.exp(-0.5 * ((np.arange(h) + y0 - cy) / c.glow_sigma_px) ** 2)
+            rate += c.sky_e_per_s_px * c.glow_contrast * np.outer(gy, gx)
+        return rate
+
+    # ---- reading ---------------------------------------------------------------------------
+
+    def response(self, x_dn: np.ndarray) -> np.ndarray:
+        """Bent, clipped per-coadd reading (DN) of a true per-coadd level x_dn (noise-free)."""
+        c = self.config
+        x = np.asarray(x_dn, dtype=float)
+        excess = np.clip(x - c.linear_limit_dn, 0.0, None)
+        y = np.where(x < self._x_clip, x - self._nl_k * excess**2, c.saturation_dn)
+        return np.minimum(y, c.saturation_dn)
+
+    def read(self, expected_e_per_s: np.ndarray, itime_s: float, coadds: int, sampmode: int = 2,
+             rng: np.random.Generator | None = None, *,
+             origin_px: tuple[int, int] | None = None, reads: int | None = None,
+             check_itime: bool = True) -> np.ndarray:
+        """One NIRC2 frame (DN, float32, summed over coadds) from an expected e-/s/px rate.
+
+        expected_e_per_s is the star + halo + sky + glow rate on the sub-array (the caller
+        builds the sum); dark current and the bad pixels of this sub-array are added here.
+        origin_px is the sub-array's full-frame (x0, y0), centred by default.
+        """
+        rate_in = np.asarray(expected_e_per_s, dtype=float)
+        if rate_in.ndim != 2 or rate_in.shape[0] != rate_in.shape[1]:
+            raise ValueError(f"expected a square sub-array rate, got shape {rate_in.shape}")
+        size = rate_in.shape[0]
+        if check_itime:
+            self.validate(itime_s, coadds, size, sampmode, origin_px)
+        elif size not in SUBARRAY_SIZES:
+            raise ValueError(f"sub-array must be one of {SUBARRAY_SIZES} px (got {size})")
+        if np.any(rate_in < 0) or not np.all(np.isfinite(rate_in)):
+            raise ValueError("expected_e_per_s must be finite and >= 0")
+        rng = rng if rng is not None else np.random.default_rng()
+        c = self.config
+        x0, y0 = self._origin(size, origin_px)
+        sl = (slice(y0, y0 + size), slice(x0, x0 + size))
+        n = int(coadds)
+        g = c.gain_e_per_dn
+
+        rate = rate_in * self._response[sl] + self._extra_rate[sl] + c.dark_e_per_s
+        lam_coadd_e = rate * itime_s
+        mu_dn = lam_coadd_e / g                     # per-coadd mean level, DN
+        sig_dn = np.sqrt(lam_coadd_e) / g
+        hi = mu_dn + 5.0 * sig_dn
+        lo = mu_dn - 5.0 * sig_dn
+
+        total_e = rng.poisson(lam_coadd_e * n).astype(np.float64)
+        out = total_e / g                           # linear pixels: done
+        bent = hi > c.linear_limit_dn
+        if np.any(bent):
+            out[bent] = n * self.response(out[bent] / n)
+        edge = (hi > self._x_clip) & (lo <= self._x_clip)
+        if np.any(edge):
+            # near saturation: some coadds clip, others not — draw them one by one
+            per = rng.poisson(np.broadcast_to(lam_coadd_e[edge], (n, int(edge.sum()))))
+            out[edge] = self.response(per / g).sum(axis=0)
+        full = lo > self._x_clip
+        if np.any(full):
+            out[full] = n * c.saturation_dn
+        rn_dn = self.read_noise_e(sampmode, reads) / g
+        if rn_dn > 0:
+            out += rng.standard_normal(out.shape) * (rn_dn * math.sqrt(n))
+        return out.astype(np.float32)
+
+    def expected_dn(self, expected_e_per_s: np.ndarray, itime_s: float, coadds: int, *,
+                    origin_px: tuple[int, int] | None = None) -> np.ndarray:
+        """Noise-free frame (DN, summed over coadds) for the same inputs as read()."""
+        rate_in = np.asarray(expected_e_per_s, dtype=float)
+        size = rate_in.shape[0]
+        x0, y0 = self._origin(size, origin_px)
+        sl = (slice(y0, y0 + size), slice(x0, x0 + size))
+        rate = rate_in * self._response[sl] + self._extra_rate[sl] + self.config.dark_e_per_s
+        return coadds * self.response(rate * itime_s / self.config.gain_e_per_dn)
