@@ -1,0 +1,371 @@
+"""Keck/NIRC2 vortex-coronagraph train (HCIPy): pupil, vortex, Lyot stop → detector images."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Literal, get_args
+
+import hcipy as hp
+import numpy as np
+from scipy.optimize import brentq
+
+from qacitsd.logs import get_logger
+
+VortexKind = Literal["scalar+2", "scalar-2", "vector"]
+
+MAS_PER_RAD = 180.0 / math.pi * 3600.0e3
+
+# Zernike names → Noll index (hcipy's noll_to_zernike: m > 0 is the cos term, m < 0 the sin term).
+ZERNIKE_NOLL: dict[str, int] = {
+    "defocus": 4,
+    "astig45": 5,
+    "astig0": 6,
+    "coma_y": 7,
+    "coma_x": 8,
+    "trefoil30": 9,
+    "trefoil0": 10,
+    "spherical": 11,
+}
+
+# Keck segments are 1.8 m corner to corner; only their pitch/size ratio to the circumscribed
+# diameter matters once the pupil is scaled to 10.93 m (below).
+_SPIDER_ANGLES_DEG = (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)
+_NUM_RINGS = 3
+
+
+@dataclass(frozen=True)
+class OpticsSampling:
+    """Numerical sampling of the optical train (pupil pixels, vortex multi-scale MFT, patch)."""
+
+    pupil_px: int = 256
+    pupil_supersample: int = 8
+    vortex_q: int = 64
+    vortex_scaling_factor: int = 4
+    vortex_window_size: int = 32
+    patch_px: int = 128
+
+
+# Named sampling profiles.  "default" sits within 2 % of "converged" on the QACITS slopes
+# (measured by `qacits-sim characterize`, see docs/simulator-vs-paper.md); "fast" is for tests.
+SAMPLING_PROFILES: dict[str, OpticsSampling] = {
+    "fast": OpticsSampling(pupil_px=128, pupil_supersample=4, vortex_q=32,
+                           vortex_scaling_factor=4, vortex_window_size=16, patch_px=96),
+    "default": OpticsSampling(),
+    "converged": OpticsSampling(pupil_px=512, pupil_supersample=8, vortex_q=1024,
+                                vortex_scaling_factor=4, vortex_window_size=32, patch_px=128),
+}
+
+
+@dataclass(frozen=True)
+class OpticsConfig:
+    """Physical configuration of the Keck/NIRC2 L′ vortex train (Table 1 of the paper)."""
+
+    wavelength_m: float = 3.776e-6
+    pixel_scale_mas: float = 9.971
+    pupil_diameter_m: float = 10.93
+    lyot_outer_fraction: float = 0.80
+    lyot_inner_fraction: float = 0.27
+    lyot_spider_fraction: float = 0.0061
+    obstruction_fraction: float = 0.24
+    spider_fraction: float = 0.0023
+    gap_fraction: float = 2.7e-4
+    vortex: VortexKind = "scalar+2"
+    sampling: OpticsSampling = field(default_factory=OpticsSampling)
+
+
+def keck_segment_flat_m(pupil_diameter_m: float, gap_m: float) -> float:
+    """Segment flat-to-flat size for which 3 rings of hexagons (pitch flat + gap) span the pupil."""
+    centres = hp.make_hexagonal_grid(1.0, _NUM_RINGS)
+    cx = np.asarray(centres.x)
+    cy = np.asarray(centres.y)
+    # hcipy's grid has neighbours at 30° + k·60°, so the flats face them and corners sit at k·60°.
+    ang = np.deg2rad(np.arange(6) * 60.0)
+
+    def excess(flat: float) -> float:
+        pitch = flat + gap_m
+        r = flat / math.sqrt(3.0)
+        px = cx[:, None] * pitch + r * np.cos(ang)[None, :]
+        py = cy[:, None] * pitch + r * np.sin(ang)[None, :]
+        return float(2.0 * np.hypot(px, py).max() - pupil_diameter_m)
+
+    return float(brentq(excess, 0.01 * pupil_diameter_m, 0.5 * pupil_diameter_m, xtol=1e-12))
+
+
+def keck_segment_centres(config: OpticsConfig) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(x_m, y_m, flat_m, pitch_m) of the 36 Keck segments (the central one is absent)."""
+    d = config.pupil_diameter_m
+    flat = keck_segment_flat_m(d, config.gap_fraction * d)
+    pitch = flat + config.gap_fraction * d
+    centres = hp.make_hexagonal_grid(pitch, _NUM_RINGS)
+    keep = np.hypot(centres.x, centres.y) > 0.5 * pitch
+    return np.asarray(centres.x)[keep], np.asarray(centres.y)[keep], flat, pitch
+
+
+def make_keck_pupil(config: OpticsConfig, *, gaps: bool = True, spiders: bool = True,
+                    obstruction: bool = True) -> hp.field.field_generator:
+    """Keck entrance pupil to Table 1: 36 hexagons, gaps, central obstruction, three spiders."""
+    d = config.pupil_diameter_m
+    gap_m = config.gap_fraction * d if gaps else 0.0
+    cx, cy, _, pitch = keck_segment_centres(config)
+    segment = hp.make_hexagonal_aperture(2.0 / math.sqrt(3.0) * (pitch - gap_m), np.pi / 2)
+    positions = hp.CartesianGrid(hp.UnstructuredCoords([cx, cy]))
+    segmented = hp.make_segmented_aperture(segment, positions)
+    obstruction_gen = hp.make_circular_aperture(config.obstruction_fraction * d)
+    spider_gens = [hp.make_spider_infinite([0, 0], a, config.spider_fraction * d)
+                   for a in _SPIDER_ANGLES_DEG]
+
+    def func(grid: hp.Grid) -> hp.Field:
+        if grid.is_regular:
+            res = np.asarray(segmented(grid), dtype=float)
+        else:
+            # hcipy's masked segment union only writes through on regular grids.
+            res = np.zeros(grid.size)
+            for p in positions.points:
+                res = np.maximum(res, np.asarray(segment(grid.shifted(-p)), dtype=float))
+        if obstruction:
+            res = res * (1 - obstruction_gen(grid))
+        if spiders:
+            for s in spider_gens:
+                res = res * s(grid)
+        return hp.Field(res, grid)
+
+    return func
+
+
+def make_lyot_stop(config: OpticsConfig, shift: tuple[float, float] = (0.0, 0.0),
+                   rotation_deg: float = 0.0) -> hp.field.field_generator:
+    """NIRC2 Lyot stop to Table 1, rotated about its centre then shifted (fraction of D)."""
+    d = config.pupil_diameter_m
+    outer = hp.make_circular_aperture(config.lyot_outer_fraction * d)
+    inner = hp.make_circular_aperture(config.lyot_inner_fraction * d)
+    spider_gens = [hp.make_spider_infinite([0, 0], a, config.lyot_spider_fraction * d)
+                   for a in _SPIDER_ANGLES_DEG]
+
+    def stop(grid: hp.Grid) -> hp.Field:
+        res = np.asarray(outer(grid), dtype=float) * (1 - inner(grid))
+        for s in spider_gens:
+            res = res * s(grid)
+        return hp.Field(res, grid)
+
+    rotated = hp.make_rotated_aperture(stop, np.deg2rad(rotation_deg)) if rotation_deg else stop
+    if shift[0] or shift[1]:
+        return hp.make_shifted_aperture(rotated, np.array([shift[0] * d, shift[1] * d]))
+    return rotated
+
+
+def _mft_matrix(coords_m: np.ndarray, n_out: int, center_px: float, pixel_rad: float,
+                wavelength_m: float) -> np.ndarray:
+    """(n_out, n_in) matrix exp(−2πi x θ/λ) onto pixels whose optical axis is at center_px."""
+    theta = (np.arange(n_out) - center_px) * pixel_rad
+    return np.exp(-2j * np.pi * np.outer(theta, coords_m) / wavelength_m)
+
+
+class KeckVortexOptics:
+    """The optical train: entrance pupil → charge-2 vortex → Lyot stop → detector pixels."""
+
+    def __init__(self, config: OpticsConfig | None = None, *, batch: int = 8):
+        cfg = config or OpticsConfig()
+        if cfg.vortex not in get_args(VortexKind):
+            raise ValueError(f"vortex must be one of {get_args(VortexKind)}, got {cfg.vortex!r}")
+        self.config = cfg
+        self.batch = max(1, int(batch))
+        s = cfg.sampling
+        self._log = get_logger("sim.optics", pupil_px=s.pupil_px, vortex=cfg.vortex)
+        d = cfg.pupil_diameter_m
+        self.pupil_grid = hp.make_pupil_grid(s.pupil_px, d)
+        self.aperture = hp.evaluate_supersampled(make_keck_pupil(cfg), self.pupil_grid,
+                                                 s.pupil_supersample)
+        self._coords_m = np.asarray(self.pupil_grid.separated_coords[0], dtype=float)
+        self._dx_m = d / s.pupil_px
+        shaped = (s.pupil_px, s.pupil_px)
+        xs = np.asarray(self.pupil_grid.x, dtype=float).reshape(shaped)
+        ys = np.asarray(self.pupil_grid.y, dtype=float).reshape(shaped)
+        # Tilt basis: phase (rad) per λ/D_L of tip-tilt, precomputed.
+        self._tilt_x = 2 * np.pi * xs / self.lyot_diameter_m
+        self._tilt_y = 2 * np.pi * ys / self.lyot_diameter_m
+        self._aperture_2d = np.asarray(self.aperture, dtype=float).reshape(shaped)
+        charges = {"scalar+2": (2,), "scalar-2": (-2,), "vector": (2, -2)}[cfg.vortex]
+        self._vortices = [
+            hp.VortexCoronagraph(self.pupil_grid, c, q=s.vortex_q,
+                                 scaling_factor=s.vortex_scaling_factor,
+                                 window_size=s.vortex_window_size)
+            for c in charges
+        ]
+        self._static_phase = np.zeros(shaped)
+        self.aberrations_nm: dict[str, float] = {}
+        self._mft_cache: dict[tuple[int, float, float], tuple[np.ndarray, np.ndarray]] = {}
+        self.set_lyot()
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def lyot_diameter_m(self) -> float:
+        """D_L: the Lyot stop's outer diameter in metres at the entrance-pupil scale."""
+        return self.config.lyot_outer_fraction * self.config.pupil_diameter_m
+
+    @property
+    def lod_rad(self) -> float:
+        """λ/D_L in radians."""
+        return self.config.wavelength_m / self.lyot_diameter_m
+
+    @property
+    def lod_mas(self) -> float:
+        """λ/D_L in milliarcseconds."""
+        return self.lod_rad * MAS_PER_RAD
+
+    @property
+    def lod_px(self) -> float:
+        """λ/D_L in detector pixels."""
+        return self.lod_mas / self.config.pixel_scale_mas
+
+    @property
+    def lyot_shift(self) -> tuple[float, float]:
+        """Current Lyot-stop shift (fraction of the pupil diameter)."""
+        return self._lyot_shift
+
+    @property
+    def lyot_rotation_deg(self) -> float:
+        """Current Lyot-stop rotation (degrees)."""
+        return self._lyot_rotation_deg
+
+    @property
+    def lyot_stop(self) -> hp.Field:
+        """The Lyot stop transmission on the pupil grid."""
+        return self._lyot_field
+
+    def set_lyot(self, shift: tuple[float, float] = (0.0, 0.0), rotation_deg: float = 0.0) -> None:
+        """Place the Lyot stop: shift (fraction of the 10.93 m diameter) and rotation (degrees)."""
+        s = self.config.sampling
+        shift = (float(shift[0]), float(shift[1]))
+        gen = make_lyot_stop(self.config, shift, float(rotation_deg))
+        self._lyot_field = hp.evaluate_supersampled(gen, self.pupil_grid, s.pupil_supersample)
+        self._lyot_shift = shift
+        self._lyot_rotation_deg = float(rotation_deg)
+        lyot = np.asarray(self._lyot_field, dtype=float).reshape(s.pupil_px, s.pupil_px)
+        rows = np.flatnonzero(lyot.any(axis=1))
+        cols = np.flatnonzero(lyot.any(axis=0))
+        # Only the Lyot stop's bounding box feeds the detector MFT: crop to it.
+        self._rows = slice(int(rows[0]), int(rows[-1]) + 1)
+        self._cols = slice(int(cols[0]), int(cols[-1]) + 1)
+        self._lyot_crop = lyot[self._rows, self._cols]
+        off_axis = self._aperture_2d * lyot
+        # Total off-axis PSF power through the Lyot stop: the image unit.
+        self._power_ref = float(np.sum(off_axis**2) * self._dx_m**2)
+        self._mft_cache.clear()
+
+    def set_aberrations(self, zernike_nm: dict[str, float]) -> None:
+        """Static aberrations: Noll-normalised Zernike coefficients (nm rms) on the 10.93 m disk."""
+        s = self.config.sampling
+        phase = np.zeros(s.pupil_px * s.pupil_px)
+        for name, nm in zernike_nm.items():
+            if name in ZERNIKE_NOLL:
+                j = ZERNIKE_NOLL[name]
+            elif name.startswith("noll") and name[4:].isdigit():
+                j = int(name[4:])
+            else:
+                raise ValueError(
+                    f"unknown aberration {name!r}; use {sorted(ZERNIKE_NOLL)} or nollJ")
+            n, m = hp.noll_to_zernike(j)
+            z = np.asarray(hp.zernike(n, m, self.config.pupil_diameter_m, self.pupil_grid))
+            phase += 2 * np.pi * float(nm) * 1e-9 / self.config.wavelength_m * z
+        self._static_phase = phase.reshape(s.pupil_px, s.pupil_px)
+        self.aberrations_nm = dict(zernike_nm)
+
+    # ------------------------------------------------------------------ propagation
+    def _detector_mft(self, patch_px: int, center_px: tuple[float, float]
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        key = (patch_px, float(center_px[0]), float(center_px[1]))
+        cached = self._mft_cache.get(key)
+        if cached is None:
+            pix_rad = self.config.pixel_scale_mas / MAS_PER_RAD
+            lam = self.config.wavelength_m
+            ax = _mft_matrix(self._coords_m[self._cols], patch_px, center_px[0], pix_rad, lam)
+            ay = _mft_matrix(self._coords_m[self._rows], patch_px, center_px[1], pix_rad, lam)
+            cached = (ay, np.ascontiguousarray(ax.T))
+            if len(self._mft_cache) > 16:
+                self._mft_cache.clear()
+            self._mft_cache[key] = cached
+        return cached
+
+    def _intensity_scale(self) -> float:
+        pix_rad = self.config.pixel_scale_mas / MAS_PER_RAD
+        lam = self.config.wavelength_m
+        return self._dx_m**4 * pix_rad**2 / lam**2 / self._power_ref
+
+    def _pupil_fields(self, tt_lod: np.ndarray, phase_screens: np.ndarray | None) -> np.ndarray:
+        """(m, N, N) complex entrance-pupil fields for m tip-tilts (and screens)."""
+        phase = (self._static_phase[None]
+                 + tt_lod[:, 0, None, None] * self._tilt_x[None]
+                 + tt_lod[:, 1, None, None] * self._tilt_y[None])
+        if phase_screens is not None:
+            phase = phase + phase_screens
+        return self._aperture_2d[None] * np.exp(1j * phase)
+
+    def intensities(self, tt_lod: np.ndarray, *, center_px: tuple[float, float] | None = None,
+                    phase_screens: np.ndarray | None = None, coronagraph: bool = True,
+                    patch_px: int | None = None) -> np.ndarray:
+        """(m, P, P) images, one per row of tt_lod (m, 2) [and per screen]; units as image()."""
+        s = self.config.sampling
+        n_pix = int(patch_px or s.patch_px)
+        c = center_px if center_px is not None else ((n_pix - 1) / 2, (n_pix - 1) / 2)
+        tts = np.atleast_2d(np.asarray(tt_lod, dtype=float))
+        if phase_screens is not None:
+            phase_screens = np.asarray(phase_screens, dtype=float)
+            if phase_screens.ndim == 2:
+                phase_screens = phase_screens[None]
+            if phase_screens.shape[1:] != (s.pupil_px, s.pupil_px):
+                raise ValueError(f"phase_screens must be (n, {s.pupil_px}, {s.pupil_px}), "
+                                 f"got {phase_screens.shape}")
+            if tts.shape[0] == 1:
+                tts = np.repeat(tts, phase_screens.shape[0], axis=0)
+            elif tts.shape[0] != phase_screens.shape[0]:
+                raise ValueError("tt_lod rows must match the number of phase screens")
+        ay, axt = self._detector_mft(n_pix, (float(c[0]), float(c[1])))
+        scale = self._intensity_scale()
+        out = np.empty((tts.shape[0], n_pix, n_pix))
+        for start in range(0, tts.shape[0], self.batch):
+            stop = min(start + self.batch, tts.shape[0])
+            screens = None if phase_screens is None else phase_screens[start:stop]
+            pupil = self._pupil_fields(tts[start:stop], screens)
+            acc = np.zeros((stop - start, n_pix, n_pix))
+            lyot_fields = self._lyot_fields(pupil) if coronagraph else [pupil]
+            for lyot in lyot_fields:
+                e = lyot[:, self._rows, self._cols] * self._lyot_crop[None]
+                img = ay[None] @ e @ axt[None]
+                acc += img.real**2 + img.imag**2
+            out[start:stop] = acc * (scale / len(lyot_fields))
+        return out
+
+    def _lyot_fields(self, pupil: np.ndarray) -> list[np.ndarray]:
+        """Lyot-plane fields (before the stop) behind each vortex handedness in use."""
+        m, n, _ = pupil.shape
+        fields = []
+        wf = hp.Wavefront(hp.Field(pupil.reshape(m, n * n), self.pupil_grid), 1.0)
+        for vc in self._vortices:
+            lyot = vc.forward(wf)
+            fields.append(np.asarray(lyot.electric_field).reshape(m, n, n))
+        return fields
+
+    def image(self, tt_lod: tuple[float, float], *, center_px: tuple[float, float] | None = None,
+              phase_screens: np.ndarray | None = None, coronagraph: bool = True,
+              patch_px: int | None = None) -> np.ndarray:
+        """Mean detector image (fraction of the off-axis PSF power) with the star at tt_lod."""
+        imgs = self.intensities(np.asarray([tt_lod], dtype=float), center_px=center_px,
+                                phase_screens=phase_screens, coronagraph=coronagraph,
+                                patch_px=patch_px)
+        return imgs.mean(axis=0)
+
+    def offaxis_psf(self, star_px: tuple[float, float], patch_px: int, *,
+                    phase_screens: np.ndarray | None = None) -> np.ndarray:
+        """Non-coronagraphic PSF (Lyot stop in, vortex out), star at star_px of the patch."""
+        # Without the vortex only the star matters: put the optical axis on the star itself.
+        return self.image((0.0, 0.0), center_px=star_px, phase_screens=phase_screens,
+                          coronagraph=False, patch_px=patch_px)
+
+    def with_sampling(self, sampling: OpticsSampling) -> KeckVortexOptics:
+        """A new train with the same physics (Lyot placement, aberrations) and another sampling."""
+        other = KeckVortexOptics(replace(self.config, sampling=sampling), batch=self.batch)
+        other.set_lyot(self._lyot_shift, self._lyot_rotation_deg)
+        if self.aberrations_nm:
+            other.set_aberrations(self.aberrations_nm)
+        return other
