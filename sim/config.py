@@ -98,25 +98,32 @@ class Instrument(_Strict):
     )
     max_itime_s: float = Field(600.0, gt=0.0, le=3600.0)
     max_coadds: int = Field(10_000, ge=1, le=100_000)
-    sampmodes: tuple[int, ...] = (1, 2, 3)
+    sampmodes: tuple[int, ...] = (2, 3, 4)
     coronagraph_radius_lod: float = Field(3.0, ge=0.5, le=20.0)
     halo_extent_px: int = Field(2048, ge=256, le=8192)
 
 
 class DetectorSettings(_Strict):
-    """NIRC2 InSb detector numbers (fed to sim.detector.DetectorConfig where it has the field)."""
+    """NIRC2 InSb detector numbers (the fields of sim.detector.DetectorConfig, + throughput)."""
 
     gain_e_per_dn: float = Field(4.0, gt=0.0, le=100.0)
     read_noise_e: float = Field(80.0, ge=0.0, le=1000.0)
-    dark_e_per_s: float = Field(0.1, ge=0.0, le=100.0)
+    mcds_reads: int = Field(8, ge=1, le=128)
+    dark_e_per_s: float = Field(0.05, ge=0.0, le=100.0)
     sky_e_per_s_px: float = Field(3.0e4, ge=0.0, le=1e6)
-    saturation_dn: float = Field(16000.0, ge=100.0, le=1e6)
-    nonlinearity_dn: float = Field(10000.0, ge=100.0, le=1e6)
-    glow_sigma_px: float = Field(6.0, gt=0.0, le=100.0)
-    glow_contrast: float = Field(0.05, ge=0.0, le=10.0)
-    bad_pixel_fraction: float = Field(0.002, ge=0.0, le=0.2)
-    throughput: float = Field(0.3, gt=0.0, le=1.0)
+    saturation_dn: float = Field(10000.0, ge=100.0, le=1e6)
+    linear_limit_dn: float = Field(5000.0, ge=10.0, le=1e6)
+    nonlinearity_at_saturation: float = Field(0.03, ge=0.0, le=0.25)
+    glow_sigma_px: float = Field(12.0, gt=0.0, le=100.0)
+    glow_contrast: float = Field(0.03, ge=0.0, le=10.0)
+    bad_pixel_fraction: float = Field(0.002, ge=0.0, le=0.1)
+    hot_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    hot_rate_min_e_per_s: float = Field(1.0e4, gt=0.0, le=1e9)
+    hot_rate_max_e_per_s: float = Field(1.0e6, gt=0.0, le=1e9)
+    dead_response: float = Field(0.0, ge=0.0, le=1.0)
+    prnu_rms: float = Field(0.0, ge=0.0, le=0.5)
     seed: int = Field(20150609, ge=0)
+    throughput: float = Field(0.3, gt=0.0, le=1.0)
 
 
 class Sampling(_Strict):
@@ -194,15 +201,20 @@ class Disturbances(_Strict):
     """AO residuals, tip-tilt jitter and slow drift (PHYSICS.md 'Realistic disturbances')."""
 
     ao_enabled: bool = True
-    ao_strehl: float = Field(0.87, ge=0.5, le=0.99)
+    ao_strehl: float = Field(0.87, ge=0.6, le=0.95)
     ao_coherence_time_s: float = Field(0.05, gt=0.0, le=100.0)
+    ao_n_act: float = Field(21.0, gt=0.0, le=200.0)
+    ao_slow_fraction: float = Field(0.0, ge=0.0, le=1.0)
+    ao_slow_coherence_time_s: float = Field(30.0, gt=0.0, le=3600.0)
     ao_realisations: int | None = Field(None, ge=1, le=1024)
     jitter_rms_mas: float = Field(3.0, ge=0.0, le=50.0)
+    jitter_coherence_time_s: float = Field(0.01, gt=0.0, le=10.0)
     drift_enabled: bool = True
     drift_rate_mas_per_min: float = Field(2.7, ge=0.0, le=100.0)
     drift_direction_deg: float = Field(100.0, ge=-360.0, le=360.0)
     drift_random_walk_mas_per_sqrt_min: float = Field(0.5, ge=0.0, le=50.0)
     drift_pupil_rotation_mas: float = Field(0.0, ge=0.0, le=200.0)
+    drift_pupil_rotation_angle_deg: float = Field(0.0, ge=-360.0, le=360.0)
 
 
 class LyotStep(_Strict):
@@ -252,7 +264,7 @@ class MappingError(_Strict):
 
     rotation_deg: float = Field(0.0, ge=-45.0, le=45.0)
     scale_error: float = Field(0.0, ge=-0.5, le=0.5)
-    flip: Literal["none", "x", "y"] = "none"
+    flip: bool = False  # the y axis mirrored
 
 
 class VortexSettings(_Strict):
