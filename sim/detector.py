@@ -52,8 +52,8 @@ def subarray_origin(size: int, full_frame_px: int = 1024,
     if center_px is None:
         o = (full_frame_px - size) // 2
         return o, o
-    x0 = round(center_px[0] - (size - 1) / 2.0)
-    y0 = round(center_px[1] - (size - 1) / 2.0)
+    x0 = math.floor(center_px[0] - (size - 1) / 2.0 + 0.5)
+    y0 = math.floor(center_px[1] - (size - 1) / 2.0 + 0.5)
     return (min(max(x0, 0), full_frame_px - size), min(max(y0, 0), full_frame_px - size))
 
 
@@ -75,8 +75,8 @@ class DetectorConfig:
     glow_center_full_px: tuple[float, float] = (542.0, 497.0)
     bad_pixel_fraction: float = 0.002   # hot + dead
     hot_fraction: float = 0.5           # of the bad pixels, the hot ones
-    hot_rate_min_e_per_s: float = 1.0e4
-    hot_rate_max_e_per_s: float = 1.0e6
+    hot_rate_min_e_per_s: float = 1.0e5
+    hot_rate_max_e_per_s: float = 1.0e7
     dead_response: float = 0.0          # response of dead pixels (0: they read only noise)
     prnu_rms: float = 0.0               # pixel response non-uniformity (0: flat-fielded)
     seed: int = 0

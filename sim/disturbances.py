@@ -10,6 +10,7 @@ from typing import Any, Self
 
 import numpy as np
 import scipy.fft
+import scipy.signal
 
 __all__ = [
     "AOResiduals",
@@ -300,9 +301,8 @@ class TipTiltJitter(_FromDict):
             rho = math.exp(-self.dt_s / self.coherence_time_s)
             e = rng.standard_normal((self.block_steps, 2))
             e[1:] *= math.sqrt(1.0 - rho * rho)
-            # x_i = rho·x_{i-1} + e_i, solved in closed form by a scaled cumulative sum.
-            powers = rho ** np.arange(self.block_steps)
-            blk = (np.cumsum(e / powers[:, None], axis=0) * powers[:, None]) * self.rms_mas
+            # x_i = rho·x_{i-1} + e_i: an AR(1) filter (exact OU discretisation)
+            blk = scipy.signal.lfilter([1.0], [1.0, -rho], e, axis=0) * self.rms_mas
             self._blocks[b] = blk
             while len(self._blocks) > 16:
                 self._blocks.popitem(last=False)
