@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import pathlib
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -12,7 +13,7 @@ import numpy as np
 import numpy.typing as npt
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-from scipy.optimize import curve_fit
+from scipy.optimize import OptimizeWarning, curve_fit
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -392,11 +393,20 @@ def fit_eq2(
     b0 = float(p2 + 3 * a0 * x0_guess)
     c0 = float(p1 + 3 * a0 * x0_guess**2 + 2 * p2 * x0_guess)
     try:
-        popt, pcov = curve_fit(_cubic_eq2, t, d_in, p0=[a0, b0, c0, x0_guess], maxfev=20000)
+        with warnings.catch_warnings():
+            # A noise-free scan has no residual variance: the covariance is computed below.
+            warnings.simplefilter("ignore", OptimizeWarning)
+            popt, _ = curve_fit(_cubic_eq2, t, d_in, p0=[a0, b0, c0, x0_guess], maxfev=20000)
     except RuntimeError as exc:
         raise ValueError(f"inner cubic fit did not converge: {exc}") from exc
+    # Covariance s²(JᵀJ)⁻¹ from the analytic Jacobian at the optimum.
+    a_f, b_f, c_f, x0_f = (float(v) for v in popt)
+    u = t - x0_f
+    jac = np.column_stack([u**3, u**2, u, -(3 * a_f * u**2 + 2 * b_f * u + c_f)])
+    r_in = d_in - _cubic_eq2(t, a_f, b_f, c_f, x0_f)
+    s2 = float(r_in @ r_in) / max(t.size - 4, 1)
+    pcov = s2 * np.linalg.pinv(jac.T @ jac)
     perr = np.sqrt(np.clip(np.diag(pcov), 0.0, None))
-    perr = np.where(np.isfinite(perr), perr, np.inf)
     inner = InnerModel(
         a=float(popt[0]), b=float(popt[1]), c=float(popt[2]), x0=float(popt[3]),
         sigma_a=float(perr[0]), sigma_b=float(perr[1]),
