@@ -168,8 +168,9 @@ class World:
             cx, cy = (float(v) for v in subarray_center)
             if not (math.isfinite(cx) and math.isfinite(cy)):
                 raise ValueError(f"subarray_center must be finite, got {subarray_center!r}")
-        x0 = math.floor(cx - (subarray - 1) / 2.0 + 0.5)
-        y0 = math.floor(cy - (subarray - 1) / 2.0 + 0.5)
+        # Python round (half to even), as sim.detector.subarray_origin does.
+        x0 = round(cx - (subarray - 1) / 2.0)
+        y0 = round(cy - (subarray - 1) / 2.0)
         if x0 < 0 or y0 < 0 or x0 + subarray > n_full or y0 + subarray > n_full:
             raise ValueError(
                 f"a {subarray} px sub-array centred on ({cx}, {cy}) has origin ({x0}, {y0}) and "

@@ -1,0 +1,166 @@
+"""sim.world on the fast profile: truth, offsets through the mapping, durations, frames, seeds."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+import numpy as np
+import pytest
+
+from qacitsd.estimator import differential_intensities, psf_flux
+from sim.config import load_scenario, load_sim_config
+from sim.world import World
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_sim_config()
+
+
+def _world(cfg, name: str) -> World:
+    return World(cfg, load_scenario(name), profile="fast")
+
+
+def test_ideal_truth_keywords_equal_the_commanded_tiptilt(cfg) -> None:
+    w = _world(cfg, "ideal")
+    assert w.truth(0.0)["tt_lod"] == [0.0, 0.0]
+    cmd_lod = (0.23, -0.11)
+    settle = w.offset(0.0, cmd_lod[0] * w.lod_px, cmd_lod[1] * w.lod_px)
+    ex = w.expose(settle)
+    assert ex.header["SIMTTX"] == pytest.approx(cmd_lod[0], abs=1e-9)
+    assert ex.header["SIMTTY"] == pytest.approx(cmd_lod[1], abs=1e-9)
+    assert w.truth(100.0)["tt_lod"] == pytest.approx(list(cmd_lod), abs=1e-9)
+    h = ex.header
+    assert h["SIMSCEN"] == "ideal" and h["SIMSEED"] == 1
+    assert (h["SUBX0"], h["SUBY0"]) == (257, 257)  # 512 px centred, 1-based
+    assert h["ITIME"] == 0.2 and h["COADDS"] == 10 and h["EXPTIME"] == pytest.approx(2.0)
+    assert ex.pixels.shape == (512, 512) and ex.pixels.dtype == np.float32
+
+
+def test_offset_moves_the_star_through_the_configured_mapping(cfg) -> None:
+    w = _world(cfg, "misrotated")
+    t = 120.0
+    before = np.array(w.truth(t)["star_px"])
+    w.offset(t, 10.0, 0.0)
+    after = np.array(w.truth(t)["star_px"])
+    th = np.radians(8.0)
+    expected = 1.01 * 10.0 * np.array([np.cos(th), np.sin(th)])
+    assert after - before == pytest.approx(expected, abs=1e-9)
+    assert w.telescope_position()["dx_px"] == pytest.approx(10.0)
+    assert w.truth(t)["offsets_actual_px"] == pytest.approx(list(expected), abs=1e-9)
+    with pytest.raises(ValueError, match="dx_px"):
+        w.offset(t, float("nan"), 0.0)
+
+
+def test_durations_follow_the_overhead_model(cfg) -> None:
+    w = _world(cfg, "ideal")
+    sci = w.configure(0.5, 50, 1024, 2)
+    assert w.exposure_duration_s(sci) == pytest.approx(46.0, abs=0.5)
+    opt = w.configure(0.2, 10, 512, 2)
+    assert w.exposure_duration_s(opt) == pytest.approx(20.0, abs=0.5)
+    assert w.offset(0.0, 0.0, 0.0) == pytest.approx(3.0)
+    ex = w.expose(1234.5, opt)
+    assert ex.start_s == 1234.5 and ex.duration_s == pytest.approx(w.exposure_duration_s(opt))
+    when = dt.datetime.fromisoformat(ex.header["DATE-OBS"]).replace(tzinfo=dt.UTC)
+    assert (when - w.epoch).total_seconds() == pytest.approx(1234.5, abs=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"subarray": 300}, "subarray must be one of"),
+        ({"itime_s": 0.1, "subarray": 1024}, r"minimum integration|outside \[0.18"),
+        ({"coadds": 0}, "coadds"),
+        ({"sampmode": 1}, "sampmode"),
+        ({"subarray": 512, "subarray_center": (100.0, 511.5)}, "leaves the 1024 px detector"),
+    ],
+)
+def test_configure_rejects_what_nirc2_cannot_do(cfg, kwargs, match) -> None:
+    w = _world(cfg, "ideal")
+    args = {"itime_s": 0.2, "coadds": 10, "subarray": 512, "sampmode": 2} | kwargs
+    with pytest.raises(ValueError, match=match):
+        w.configure(**args)
+
+
+def test_configure_centres_subarrays(cfg) -> None:
+    w = _world(cfg, "ideal")
+    assert w.configure(0.02, 100, 256, 2).origin_px == (384, 384)
+    assert w.configure(0.02, 100, 256, 2, subarray_center=(542, 497)).origin_px == (414, 370)
+
+
+def test_offaxis_psf_and_sky_frames_look_as_calibration_expects(cfg) -> None:
+    w = _world(cfg, "keck-oct2015")
+    t = 0.0
+    vc = np.array(w.vortex_center_px)
+    star = np.array(w.truth(t)["star_px"])
+    # Ask the (imperfect) telescope for the calibration spot; the truth says where it went.
+    t += w.offset(t, *(vc + np.array([35.0, -35.0]) - star))
+    s = w.configure(0.02, 100, 256, 2)
+    ex = w.expose(t, s)
+    t += ex.duration_s
+    x0, y0 = s.origin_px
+    assert not ex.header["SIMCORO"]
+    pos = (ex.header["SIMSTARX"] - x0, ex.header["SIMSTARY"] - y0)
+    img = ex.pixels.astype(float)
+    sky = float(np.median(img))
+    yy, xx = np.indices(img.shape)
+    m = np.hypot(xx - pos[0], yy - pos[1]) < 12
+    cx = ((img - sky) * xx)[m].sum() / (img - sky)[m].sum()
+    cy = ((img - sky) * yy)[m].sum() / (img - sky)[m].sum()
+    assert (cx, cy) == pytest.approx(pos, abs=0.5)
+    total_dn = w._star_rate * s.itime_s * s.coadds / cfg.detector.gain_e_per_dn
+    assert 0.7 < psf_flux(img, pos, w.lod_px) / total_dn < 1.0
+    assert np.max(img - sky) / s.coadds < cfg.detector.saturation_dn  # unsaturated
+    # Sky frame: star moved far away, flat sky at the configured level plus the vortex glow.
+    t += w.offset(t, 600.0, 600.0)
+    sk = w.expose(t, s).pixels.astype(float) / s.coadds
+    sky_dn = cfg.detector.sky_e_per_s_px * s.itime_s / cfg.detector.gain_e_per_dn
+    assert np.median(sk) == pytest.approx(sky_dn, rel=0.02)
+    k = 9
+    smooth = np.cumsum(np.cumsum(np.clip(sk - np.median(sk), -50, 50), 0), 1)
+    box = smooth[k:, k:] - smooth[:-k, k:] - smooth[k:, :-k] + smooth[:-k, :-k]
+    by, bx = np.unravel_index(np.argmax(box), box.shape)
+    glow = (bx + k / 2 - 0.5 + x0, by + k / 2 - 0.5 + y0)
+    assert glow == pytest.approx(tuple(vc), abs=4.0)
+
+
+def test_coronagraphic_frame_follows_the_sign_convention(cfg) -> None:
+    w = _world(cfg, "ideal")
+    s = w.configure(0.2, 10, 256, 2)
+    w.offset(0.0, 0.3 * w.lod_px, 0.0)
+    ex = w.expose(3.0, s)
+    assert ex.header["SIMCORO"]
+    x0, y0 = s.origin_px
+    vc = (w.vortex_center_px[0] - x0, w.vortex_center_px[1] - y0)
+    f_psf = w._star_rate * s.itime_s * s.coadds / cfg.detector.gain_e_per_dn
+    sky = cfg.detector.sky_e_per_s_px * s.itime_s * s.coadds / cfg.detector.gain_e_per_dn
+    di = differential_intensities(ex.pixels.astype(float), vc, w.lod_px, f_psf, sky=sky)
+    assert di.outer[0] > 0.01  # outer slope a > 0: star to +x reads positive
+    assert abs(di.outer[1]) < 0.5 * di.outer[0]
+
+
+def test_seeds_reproduce_and_differ(cfg) -> None:
+    a, b = _world(cfg, "keck-oct2015"), _world(cfg, "keck-oct2015")
+    ea, eb = a.expose(10.0), b.expose(10.0)
+    assert np.array_equal(ea.pixels, eb.pixels) and ea.header == eb.header
+    assert a.truth(900.0) == b.truth(900.0)
+    c = World(cfg, load_scenario("keck-oct2015").model_copy(update={"seed": 7}), profile="fast")
+    ec = c.expose(10.0)
+    assert not np.array_equal(ea.pixels, ec.pixels)
+    assert c.truth(900.0)["drift_px"] != a.truth(900.0)["drift_px"]
+
+
+def test_drift_rate_and_scenario_changes(cfg) -> None:
+    w = _world(cfg, "keck-oct2015")
+    d600 = np.hypot(*w.truth(600.0)["drift_px"]) * cfg.instrument.pixel_scale_mas
+    assert 15.0 < d600 < 40.0  # ≈ 27 mas in 10 min at 2.7 mas/min, plus walk and rotation
+    frozen = w.apply_scenario_change(600.0, {"drift_enabled": False})
+    assert frozen["drift_enabled"] is False
+    assert w.truth(1200.0)["star_px"] == pytest.approx(frozen["star_px"], abs=1e-12)
+    w.apply_scenario_change(1200.0, {"drift_enabled": True})
+    assert w.truth(1200.0)["star_px"] == pytest.approx(frozen["star_px"], abs=1e-12)
+    out = w.apply_scenario_change(1300.0, {"lyot_step": [0.01, 0.0]})
+    assert out["lyot_shift"] == pytest.approx([0.018, -0.0075])
+    assert w.truth(1299.0)["lyot_shift"] == pytest.approx([0.008, -0.0075])
+    with pytest.raises(ValueError, match="unknown key"):
+        w.apply_scenario_change(1300.0, {"lyot": 1})
