@@ -301,8 +301,15 @@ class Detector:
         edge = (hi > self._x_clip) & (lo <= self._x_clip)
         if np.any(edge):
             # near saturation: some coadds clip, others not — draw them one by one
-            per = rng.poisson(np.broadcast_to(lam_coadd_e[edge], (n, int(edge.sum()))))
-            out[edge] = self.response(per / g).sum(axis=0)
+            # (in chunks of ≈ 4 M draws, so a frame full of such pixels stays within memory)
+            idx = np.flatnonzero(edge)
+            lam_edge = lam_coadd_e.ravel()[idx]
+            flat = out.reshape(-1)
+            chunk = max(1, 4_000_000 // n)
+            for i in range(0, idx.size, chunk):
+                lam = lam_edge[i:i + chunk]
+                per = rng.poisson(np.broadcast_to(lam, (n, lam.size)))
+                flat[idx[i:i + chunk]] = self.response(per / g).sum(axis=0)
         full = lo > self._x_clip
         if np.any(full):
             out[full] = n * c.saturation_dn

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.crb import tiptilt_crb, tiptilt_crb_for_exposure, tiptilt_fisher
+from sim.crb import optics_crb, tiptilt_crb, tiptilt_crb_for_exposure, tiptilt_fisher
 
 SIGMA = 2.5  # spot width (pixels; the "tip-tilt" unit is one pixel here)
 _y, _x = np.mgrid[-40:41, -40:41].astype(float)
@@ -70,3 +70,34 @@ def test_exposure_convenience_matches_direct_call():
     longer = tiptilt_crb_for_exposure(gaussian_fraction, star_e_per_s=rate, itime_s=itime,
                                       coadds=4 * coadds, sky_e_per_s_px=sky, read_noise_e=rn)
     assert longer[0] == pytest.approx(conv[0] / 2, rel=0.02)
+
+
+class _FakeOptics:
+    """Duck-typed stand-in for KeckVortexOptics: a Gaussian spot that moves with tip-tilt."""
+
+    lod_mas = 90.0
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[int, bool]] = []
+
+    def intensities(self, tt_lod, *, phase_screens=None, coronagraph=True, patch_px=None):
+        tts = np.atleast_2d(tt_lod)
+        self.calls.append((len(tts), phase_screens is not None))
+        return np.stack([gaussian_fraction((float(t[0]), float(t[1]))) for t in tts])
+
+
+def test_optics_crb_uses_one_batched_call_and_matches_closed_form():
+    from sim.detector import star_photon_rate
+
+    fake = _FakeOptics()
+    res = optics_crb(fake, lp_mag=8.0, itime_s=0.2, coadds=10, sky_e_per_s_px=0.0,
+                     read_noise_e=1e-6)
+    flux = star_photon_rate(8.0) * 2.0
+    assert fake.calls == [(5, False)]
+    assert res["sigma_lod"][0] == pytest.approx(SIGMA / math.sqrt(flux), rel=1e-3)
+    assert res["sigma_mas"][1] == pytest.approx(res["sigma_lod"][1] * 90.0)
+    screens = np.zeros((3, 4, 4))
+    res2 = optics_crb(fake, lp_mag=8.0, itime_s=0.2, coadds=10, sky_e_per_s_px=0.0,
+                      read_noise_e=1e-6, phase_screens=screens)
+    assert fake.calls[-1] == (15, True)
+    assert res2["sigma_lod"] == pytest.approx(res["sigma_lod"])
