@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,8 +29,9 @@ def centered_origin(subarray: int, center_px: tuple[float, float] | None = None)
     """Full-frame origin of a sub-array centred on `center_px` (default the detector centre)."""
     cx, cy = center_px if center_px is not None else ((FULL_FRAME_PX - 1) / 2,) * 2
     half = (subarray - 1) / 2
-    x0 = min(max(round(cx - half), 0), FULL_FRAME_PX - subarray)
-    y0 = min(max(round(cy - half), 0), FULL_FRAME_PX - subarray)
+    # half-pixel ties round up, as the simulator and NIRC2's sub-array placement do
+    x0 = min(max(math.floor(cx - half + 0.5), 0), FULL_FRAME_PX - subarray)
+    y0 = min(max(math.floor(cy - half + 0.5), 0), FULL_FRAME_PX - subarray)
     return (int(x0), int(y0))
 
 

@@ -225,14 +225,14 @@ class Observatory:
         self._exposing.add(req.id)
         rlog = log.bind(request_id=req.id)
         rlog.info("expose_start", t_s=t0, duration_s=duration, subarray=settings.subarray)
+        stall, self.stall_expose_s = self.stall_expose_s, 0.0   # armed for this one only
         wall0 = time.monotonic()
         render = _in_daemon_thread(self._render_lock, world.expose, t0, settings)
         advance = asyncio.ensure_future(self.clock.advance(duration))
         try:
             exposure, _ = await asyncio.gather(render, advance)
             self.render_wall_s = 0.5 * self.render_wall_s + 0.5 * (time.monotonic() - wall0)
-            if self.stall_expose_s > 0:   # fault injection: hang after reading out
-                stall, self.stall_expose_s = self.stall_expose_s, 0.0
+            if stall > 0:   # fault injection: hang after reading out
                 rlog.warning("expose_stalling", stall_s=stall)
                 await asyncio.sleep(stall)
         except asyncio.CancelledError:
