@@ -13,7 +13,6 @@ import numpy as np
 import numpy.typing as npt
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-from scipy.optimize import OptimizeWarning, curve_fit
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -392,6 +391,9 @@ def fit_eq2(
     a0 = float(p3)
     b0 = float(p2 + 3 * a0 * x0_guess)
     c0 = float(p1 + 3 * a0 * x0_guess**2 + 2 * p2 * x0_guess)
+    # scipy.optimize costs ≈ 0.5 s to import: only calibration needs it, not the CLI or loop.
+    from scipy.optimize import OptimizeWarning, curve_fit
+
     try:
         with warnings.catch_warnings():
             # A noise-free scan has no residual variance: the covariance is computed below.
