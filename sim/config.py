@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import math
 import tomllib
 import types
 import typing
@@ -138,10 +139,26 @@ class Sampling(_Strict):
 
 
 class Profile(_Strict):
-    """A simulator fidelity profile: optics sampling and AO realisations per frame."""
+    """A simulator fidelity profile: optics sampling and AO realisations per frame.
+
+    With seconds_per_realisation set, a frame averages ceil(ITIME·COADDS / it) independent AO
+    screens, clipped to [ao_realisations_min, ao_realisations]: a short optimisation frame
+    integrates fewer speckle realisations than a long science frame, as on sky (and costs less).
+    Without it every frame averages ao_realisations screens.
+    """
 
     sampling: Sampling = Sampling()
     ao_realisations: int = Field(16, ge=1, le=1024)
+    ao_realisations_min: int = Field(1, ge=1, le=1024)
+    seconds_per_realisation: float | None = Field(None, gt=0.0, le=3600.0)
+
+    def realisations(self, integration_s: float) -> int:
+        """AO screens averaged in a frame of integration_s seconds (ITIME·COADDS)."""
+        if self.seconds_per_realisation is None:
+            return self.ao_realisations
+        n = math.ceil(integration_s / self.seconds_per_realisation - 1e-9)
+        return max(min(self.ao_realisations_min, self.ao_realisations),
+                   min(self.ao_realisations, n))
 
 
 class SimConfig(_Strict):

@@ -102,6 +102,7 @@ class World:
             float(v) for v in (scenario.vortex.center_px or inst.vortex_center_px)
         )
         d = scenario.disturbances
+        # A scenario's fixed count overrides the profile's (possibly integration-scaled) one.
         self.n_realisations = int(d.ao_realisations or self.profile.ao_realisations)
         self._log = get_logger("sim.world", scenario=scenario.name, profile=self.profile_name)
         # One independent 32-bit seed per random component, all derived from the scenario seed.
@@ -187,6 +188,14 @@ class World:
         inst = self.config.instrument
         return (s.itime_s * s.coadds + inst.overhead_per_frame_s
                 + inst.overhead_per_coadd_s * s.coadds)
+
+    def realisations_for(self, settings: CameraSettings | None = None) -> int:
+        """AO screens a frame with these settings averages (scenario override, else profile)."""
+        s = settings or self.settings
+        fixed = self.scenario.disturbances.ao_realisations
+        if fixed is not None:
+            return int(fixed)
+        return self.profile.realisations(s.itime_s * s.coadds)
 
     def _integration_window(self, t_start_s: float, s: CameraSettings) -> tuple[float, float]:
         per_coadd = s.itime_s + self.config.instrument.overhead_per_coadd_s
@@ -427,7 +436,7 @@ class World:
         t_int = max(t1 - t0, 1e-6)
         samples = np.linspace(t0, t1, min(max(s.coadds, 2), 16))
         star_slow = np.mean([self._star_px(t) for t in samples], axis=0)
-        n = self.n_realisations if self.ao_enabled else 1
+        n = self.realisations_for(s) if self.ao_enabled else 1
         j_mean, j_deltas = self._jitter_px(t0, t_int, n)
         star = star_slow + j_mean
         vc = np.asarray(self.vortex_center_px)

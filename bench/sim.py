@@ -1,0 +1,162 @@
+"""Benchmark of the simulated observatory: wall time and memory per frame, ΔI speckle noise."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Run as `python bench/sim.py`, this file's directory comes first on sys.path and its own name
+# would shadow the `sim` package: drop it before importing the simulator.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path.pop(0)
+
+from qacitsd.estimator import differential_intensities
+from sim.config import load_scenario, load_sim_config, repo_root
+from sim.world import World
+
+TARGETS = {"opt_frame_median_s": 0.2, "sci_frame_median_s": 0.5, "peak_rss_mb": 1500.0}
+
+
+def _peak_rss_mb() -> float:
+    # ru_maxrss is KiB on Linux (bytes on macOS)
+    scale = 1.0 / 1024.0 if sys.platform != "darwin" else 1.0 / 1024.0**2
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale
+
+
+def _time_frames(world: World, settings: Any, n: int, t0: float) -> tuple[list[float], float]:
+    times = []
+    t = t0
+    for _ in range(n):
+        start = time.perf_counter()
+        ex = world.expose(t, settings)
+        times.append(time.perf_counter() - start)
+        t += ex.duration_s
+    return times, t
+
+
+def _propagation_ms(world: World, n: int) -> list[float]:
+    o = world.optics
+    p = world.profile.sampling.patch_px
+    screens = world._screens(0.0, 1.0, 1)
+    out = []
+    for _ in range(n):
+        start = time.perf_counter()
+        o.intensities(np.array([[0.05, -0.03]]), phase_screens=screens, coronagraph=True,
+                      patch_px=p)
+        out.append((time.perf_counter() - start) * 1e3)
+    return out
+
+
+def _di_noise(cfg: Any, profile: str, realisations: int, n_frames: int) -> dict[str, float]:
+    """Frame-to-frame rms of the outer and inner ΔI from the AO speckle alone (no photon noise)."""
+    sc = load_scenario("keck-oct2015")
+    d = sc.disturbances.model_copy(update={"ao_realisations": realisations,
+                                           "jitter_rms_mas": 0.0, "drift_enabled": False})
+    star = sc.star.model_copy(update={"initial_offset_lod": (0.0, 0.0)})
+    sc = sc.model_copy(update={"disturbances": d, "star": star, "name": "bench-di"})
+    w = World(cfg, sc, profile=profile)
+    s = w.configure(0.5, 50, 1024, 2)
+    x0, y0 = s.origin_px
+    vc = (w.vortex_center_px[0] - x0, w.vortex_center_px[1] - y0)
+    t = 0.0
+    outer, inner = [], []
+    for _ in range(n_frames):
+        rate, _info = w.render_rate(t, s)
+        sky = w._sky(s)
+        di = differential_intensities(rate, vc, w.lod_px, w._star_rate, sky=sky)
+        outer.append(di.outer)
+        inner.append(di.inner)
+        t += w.exposure_duration_s(s)
+    o = np.asarray(outer)
+    i = np.asarray(inner)
+    a_outer = 0.104  # paper's ideal outer slope, only to express the noise in λ/D_L and mas
+    lod_mas = w.lod_px * cfg.instrument.pixel_scale_mas
+    sd_outer = float(np.sqrt(np.mean(o.std(axis=0, ddof=1) ** 2)))
+    return {
+        "realisations": realisations,
+        "frames": n_frames,
+        "di_outer_rms": sd_outer,
+        "di_inner_rms": float(np.sqrt(np.mean(i.std(axis=0, ddof=1) ** 2))),
+        "tt_outer_rms_mas": sd_outer / a_outer * lod_mas,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark, print a table and write bench/results/sim.json."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--profile", default="full")
+    ap.add_argument("--scenario", default="keck-oct2015")
+    ap.add_argument("--frames", type=int, default=8, help="timed frames of each kind")
+    ap.add_argument("--di-frames", type=int, default=8, help="frames for the ΔI noise")
+    ap.add_argument("--out", type=Path, default=repo_root() / "bench" / "results" / "sim.json")
+    args = ap.parse_args(argv)
+
+    cfg = load_sim_config()
+    world = World(cfg, load_scenario(args.scenario), profile=args.profile)
+    opt = world.configure(0.2, 10, 512, 2)
+    sci = world.configure(0.5, 50, 1024, 2)
+    start = time.perf_counter()
+    world.expose(0.0, opt)  # builds optics, far halo, sky maps, detector
+    warm_s = time.perf_counter() - start
+    world.expose(20.0, sci)
+    opt_times, t = _time_frames(world, opt, args.frames, 100.0)
+    sci_times, _ = _time_frames(world, sci, args.frames, t)
+    prop = _propagation_ms(world, max(5, args.frames))
+    n_opt, n_sci = world.realisations_for(opt), world.realisations_for(sci)
+    noise = [_di_noise(cfg, args.profile, n, args.di_frames) for n in sorted({1, n_opt, n_sci})]
+
+    result = {
+        "opt_frame_median_s": statistics.median(opt_times),
+        "sci_frame_median_s": statistics.median(sci_times),
+        "peak_rss_mb": _peak_rss_mb(),
+        "propagation_median_ms": statistics.median(prop),
+        "propagation_per_realisation_note": "one coronagraphic propagation, one AO screen",
+        "first_frame_s": warm_s,
+        "opt_frame_times_s": opt_times,
+        "sci_frame_times_s": sci_times,
+        "profile": args.profile,
+        "scenario": args.scenario,
+        "ao_realisations_opt": n_opt,
+        "ao_realisations_sci": n_sci,
+        "sampling": world.profile.sampling.model_dump(),
+        "di_noise_per_frame": noise,
+        "targets": TARGETS,
+        "machine": {"python": platform.python_version(), "nproc": os.cpu_count(),
+                    "load_average_1min_at_end": os.getloadavg()[0]},
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+
+    rows = [
+        ("optimisation frame (512 px, 0.2 s × 10), median", f"{result['opt_frame_median_s']:.3f} s",
+         f"≤ {TARGETS['opt_frame_median_s']} s"),
+        ("science frame (1024 px, 0.5 s × 50), median", f"{result['sci_frame_median_s']:.3f} s",
+         f"≤ {TARGETS['sci_frame_median_s']} s"),
+        ("peak RSS", f"{result['peak_rss_mb']:.0f} MB", f"≤ {TARGETS['peak_rss_mb']:.0f} MB"),
+        ("one coronagraphic propagation, median", f"{result['propagation_median_ms']:.1f} ms", ""),
+        ("first frame (builds caches)", f"{warm_s:.2f} s", ""),
+    ]
+    for nz in noise:
+        rows.append((f"ΔI outer rms per frame, {nz['realisations']} AO realisation(s)",
+                     f"{nz['di_outer_rms']:.2e} (≈ {nz['tt_outer_rms_mas']:.2f} mas)", ""))
+    print(f"qacits-sim benchmark — profile {args.profile}, AO realisations per frame: "
+          f"{n_opt} (opt), {n_sci} (sci); scenario {args.scenario}")
+    for name, value, target in rows:
+        print(f"  {name:<52} {value:>24}  {target}")
+    print(f"  (load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores)")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
