@@ -8,6 +8,7 @@ from typing import Literal, get_args
 
 import hcipy as hp
 import numpy as np
+from scipy import fft as sp_fft
 from scipy.optimize import brentq
 
 from qacitsd.logs import get_logger
@@ -44,13 +45,15 @@ class OpticsSampling:
     vortex_scaling_factor: int = 4
     vortex_window_size: int = 32
     patch_px: int = 128
+    single_precision: bool = False  # complex64 propagation: ≈ 2× faster, ΔI agrees to ~1e-6
 
 
 # Named sampling profiles.  "default" sits within 2 % of "converged" on the QACITS slopes
 # (measured by `qacits-sim characterize`, see docs/simulator-vs-paper.md); "fast" is for tests.
 SAMPLING_PROFILES: dict[str, OpticsSampling] = {
     "fast": OpticsSampling(pupil_px=128, pupil_supersample=4, vortex_q=32,
-                           vortex_scaling_factor=4, vortex_window_size=16, patch_px=96),
+                           vortex_scaling_factor=4, vortex_window_size=16, patch_px=96,
+                           single_precision=True),
     "default": OpticsSampling(),
     "converged": OpticsSampling(pupil_px=512, pupil_supersample=8, vortex_q=1024,
                                 vortex_scaling_factor=4, vortex_window_size=32, patch_px=128),
@@ -161,6 +164,58 @@ def _mft_matrix(coords_m: np.ndarray, n_out: int, center_px: float, pixel_rad: f
     return np.exp(-2j * np.pi * np.outer(theta, coords_m) / wavelength_m)
 
 
+class _BatchedVortex:
+    """HCIPy's multi-scale vortex (its precomputed focal masks), run batched with numpy.
+
+    Level 0 is an FFT filter on the 2× padded pupil, the finer levels are MFTs onto small focal
+    windows (HCIPy's MultiScaleCoronagraph).  Here every level runs on a whole (m, N, N) stack
+    with matrix products, the forward transforms are shared by both handednesses, and the
+    backward transforms produce only the Lyot stop's bounding box.
+    """
+
+    def __init__(self, vortices: list[hp.VortexCoronagraph], pupil_grid: hp.Grid,
+                 dtype: type = np.complex128):
+        self.dtype = dtype
+        p0 = vortices[0].props[0]
+        self.cut = tuple(p0.cutout)
+        self.pad_shape = tuple(int(v) for v in p0.internal_grid.shape)
+        self.tf0 = [np.fft.ifftshift(np.asarray(vc.focal_masks[0]).reshape(self.pad_shape))
+                    .astype(dtype) for vc in vortices]
+        x, y = (np.asarray(c, dtype=float) for c in pupil_grid.separated_coords)
+        w_in = float(np.mean(pupil_grid.weights))
+        self.levels = []
+        for i in range(1, len(vortices[0].props)):
+            fg = vortices[0].props[i]._output_grid
+            fx, fy = (np.asarray(c, dtype=float) for c in fg.separated_coords)
+            w_out = float(np.mean(fg.weights))
+            m1 = np.exp(-2j * np.pi * np.outer(fy, y))          # (My, Ny)
+            m2 = np.exp(-2j * np.pi * np.outer(x, fx))          # (Nx, Mx)
+            masks = [np.asarray(vc.focal_masks[i]).reshape(fy.size, fx.size) * w_in * w_out
+                     for vc in vortices]
+            self.levels.append((m1.astype(dtype), m2.astype(dtype),
+                                np.conj(m1).T.astype(dtype), np.conj(m2).T.astype(dtype),
+                                [mk.astype(dtype) for mk in masks]))
+
+    def forward(self, pupil: np.ndarray, rows: slice, cols: slice) -> list[np.ndarray]:
+        """Lyot-plane fields (m, rows, cols) behind each handedness, before the Lyot stop."""
+        e = pupil.astype(self.dtype, copy=False)
+        m = e.shape[0]
+        padded = np.zeros((m, *self.pad_shape), dtype=self.dtype)
+        padded[(slice(None), *self.cut)] = e
+        spec = sp_fft.fft2(padded, axes=(-2, -1), overwrite_x=True)
+        out = []
+        for tf in self.tf0:
+            full = sp_fft.ifft2(spec * tf, axes=(-2, -1), overwrite_x=True)
+            out.append(full[(slice(None), *self.cut)][:, rows, cols])
+        for m1, m2, m1h, m2h, masks in self.levels:
+            focal = m1[None] @ e @ m2[None]
+            left = m1h[rows]
+            right = m2h[:, cols]
+            for k, mask in enumerate(masks):
+                out[k] = out[k] + left[None] @ (focal * mask[None]) @ right[None]
+        return out
+
+
 class KeckVortexOptics:
     """The optical train: entrance pupil → charge-2 vortex → Lyot stop → detector pixels."""
 
@@ -192,6 +247,8 @@ class KeckVortexOptics:
                                  window_size=s.vortex_window_size)
             for c in charges
         ]
+        self._batched = _BatchedVortex(self._vortices, self.pupil_grid,
+                                       np.complex64 if s.single_precision else np.complex128)
         self._static_phase = np.zeros(shaped)
         self.aberrations_nm: dict[str, float] = {}
         self._mft_cache: dict[tuple[int, float, float], tuple[np.ndarray, np.ndarray]] = {}
@@ -328,16 +385,19 @@ class KeckVortexOptics:
             screens = None if phase_screens is None else phase_screens[start:stop]
             pupil = self._pupil_fields(tts[start:stop], screens)
             acc = np.zeros((stop - start, n_pix, n_pix))
-            lyot_fields = self._lyot_fields(pupil) if coronagraph else [pupil]
+            if coronagraph:
+                lyot_fields = self._batched.forward(pupil, self._rows, self._cols)
+            else:
+                lyot_fields = [pupil[:, self._rows, self._cols]]
             for lyot in lyot_fields:
-                e = lyot[:, self._rows, self._cols] * self._lyot_crop[None]
-                img = ay[None] @ e @ axt[None]
+                e = lyot * self._lyot_crop[None]
+                img = ay[None] @ e.astype(ay.dtype, copy=False) @ axt[None]
                 acc += img.real**2 + img.imag**2
             out[start:stop] = acc * (scale / len(lyot_fields))
         return out
 
-    def _lyot_fields(self, pupil: np.ndarray) -> list[np.ndarray]:
-        """Lyot-plane fields (before the stop) behind each vortex handedness in use."""
+    def lyot_fields_hcipy(self, pupil: np.ndarray) -> list[np.ndarray]:
+        """Reference: Lyot-plane fields (m, N, N) from HCIPy's own (slower) forward()."""
         m, n, _ = pupil.shape
         fields = []
         wf = hp.Wavefront(hp.Field(pupil.reshape(m, n * n), self.pupil_grid), 1.0)

@@ -221,3 +221,19 @@ def test_batched_screens_average_single_propagations(optics: KeckVortexOptics) -
 def test_sampling_profiles_are_named() -> None:
     assert {"fast", "default", "converged"} <= set(SAMPLING_PROFILES)
     assert OpticsConfig().sampling == SAMPLING_PROFILES["default"]
+
+
+@pytest.mark.parametrize("single", [False, True])
+def test_batched_vortex_matches_hcipy_forward(single: bool) -> None:
+    from dataclasses import replace
+
+    optics = KeckVortexOptics(OpticsConfig(sampling=replace(SMALL, single_precision=single),
+                                           vortex="vector"))
+    n = optics.config.sampling.pupil_px
+    rng = np.random.default_rng(1)
+    pupil = optics._pupil_fields(np.array([[0.3, 0.1], [0.0, 0.0]]), rng.normal(0, 0.5, (2, n, n)))
+    mine = optics._batched.forward(pupil, slice(None), slice(None))
+    ref = optics.lyot_fields_hcipy(pupil)
+    tol = 1e-6 if single else 1e-12
+    for a, b in zip(mine, ref, strict=True):
+        assert np.max(np.abs(a - b)) < tol * np.max(np.abs(b))
