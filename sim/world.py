@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -476,9 +477,11 @@ class World:
             patch = imgs.mean(axis=0) * self._star_rate
             (sx, sy, w, h), (dx, dy) = overlap
             base = rate[dy:dy + h, dx:dx + w]
-            # Replace the far halo inside the patch by the propagated light.
-            base -= _window(halo, x0 - hx + dx, y0 - hy + dy, w, h) * self._star_rate
-            base += patch[sy:sy + h, sx:sx + w]
+            # Replace the far halo inside the patch by the propagated light, blending the two
+            # over the patch's outer rim so the seam leaves no edge in the speckle field.
+            wt = _taper(p)[sy:sy + h, sx:sx + w]
+            far = _window(halo, x0 - hx + dx, y0 - hy + dy, w, h) * self._star_rate
+            base += wt * (patch[sy:sy + h, sx:sx + w] - far)
         info = {"tt_lod": tt, "star_px": star, "coronagraphic": coro, "realisations": n,
                 "lyot_shift": shift, "lyot_rotation_deg": rot, "t_int_s": t_int}
         return rate, info
@@ -535,6 +538,17 @@ class World:
             "SIMT0": float(t_start_s),
             "SIMDUR": float(duration),
         }
+
+
+@functools.lru_cache(maxsize=8)
+def _taper(n: int, rim_px: int = 12) -> np.ndarray:
+    """(n, n) weight: 1 inside, a raised-cosine fall to 0 over the outer rim_px pixels."""
+    d = np.minimum(np.arange(n), np.arange(n)[::-1]).astype(float)
+    edge = np.clip(d / max(rim_px, 1), 0.0, 1.0)
+    w1 = 0.5 - 0.5 * np.cos(np.pi * edge)
+    out = np.outer(w1, w1)
+    out.setflags(write=False)
+    return out
 
 
 def _overlap(a: tuple[int, int, int], b: tuple[int, int, int]
