@@ -33,15 +33,18 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale
 
 
-def _time_frames(world: World, settings: Any, n: int, t0: float) -> tuple[list[float], float]:
-    times = []
+def _time_frames(world: World, settings: Any, n: int,
+                 t0: float) -> tuple[list[float], list[float], float]:
+    """Wall and CPU (all threads) seconds per frame; CPU time is less hurt by a busy machine."""
+    wall, cpu = [], []
     t = t0
     for _ in range(n):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         ex = world.expose(t, settings)
-        times.append(time.perf_counter() - start)
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
         t += ex.duration_s
-    return times, t
+    return wall, cpu, t
 
 
 def _propagation_ms(world: World, n: int) -> list[float]:
@@ -109,8 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     world.expose(0.0, opt)  # builds optics, far halo, sky maps, detector
     warm_s = time.perf_counter() - start
     world.expose(20.0, sci)
-    opt_times, t = _time_frames(world, opt, args.frames, 100.0)
-    sci_times, _ = _time_frames(world, sci, args.frames, t)
+    load_start = os.getloadavg()[0]
+    opt_times, opt_cpu, t = _time_frames(world, opt, args.frames, 100.0)
+    sci_times, sci_cpu, _ = _time_frames(world, sci, args.frames, t)
     prop = _propagation_ms(world, max(5, args.frames))
     n_opt, n_sci = world.realisations_for(opt), world.realisations_for(sci)
     noise = [_di_noise(cfg, args.profile, n, args.di_frames) for n in sorted({1, n_opt, n_sci})]
@@ -121,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         "peak_rss_mb": _peak_rss_mb(),
         "propagation_median_ms": statistics.median(prop),
         "propagation_per_realisation_note": "one coronagraphic propagation, one AO screen",
+        "opt_frame_cpu_median_s": statistics.median(opt_cpu),
+        "sci_frame_cpu_median_s": statistics.median(sci_cpu),
         "first_frame_s": warm_s,
         "opt_frame_times_s": opt_times,
         "sci_frame_times_s": sci_times,
@@ -132,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         "di_noise_per_frame": noise,
         "targets": TARGETS,
         "machine": {"python": platform.python_version(), "nproc": os.cpu_count(),
+                    "load_average_1min_at_start": load_start,
                     "load_average_1min_at_end": os.getloadavg()[0]},
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -142,6 +149,10 @@ def main(argv: list[str] | None = None) -> int:
          f"≤ {TARGETS['opt_frame_median_s']} s"),
         ("science frame (1024 px, 0.5 s × 50), median", f"{result['sci_frame_median_s']:.3f} s",
          f"≤ {TARGETS['sci_frame_median_s']} s"),
+        ("optimisation frame, CPU time (all threads), median",
+         f"{result['opt_frame_cpu_median_s']:.3f} s", ""),
+        ("science frame, CPU time (all threads), median",
+         f"{result['sci_frame_cpu_median_s']:.3f} s", ""),
         ("peak RSS", f"{result['peak_rss_mb']:.0f} MB", f"≤ {TARGETS['peak_rss_mb']:.0f} MB"),
         ("one coronagraphic propagation, median", f"{result['propagation_median_ms']:.1f} ms", ""),
         ("first frame (builds caches)", f"{warm_s:.2f} s", ""),
@@ -153,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{n_opt} (opt), {n_sci} (sci); scenario {args.scenario}")
     for name, value, target in rows:
         print(f"  {name:<52} {value:>24}  {target}")
-    print(f"  (load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores)")
+    print(f"  (load average {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end, "
+          f"on {os.cpu_count()} cores: other work on the machine inflates wall times)")
     print(f"wrote {args.out}")
     return 0
 

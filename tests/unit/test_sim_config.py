@@ -138,3 +138,12 @@ def test_scenario_change_is_validated() -> None:
 
 def test_repo_root_holds_config() -> None:
     assert (repo_root() / "config" / "sim.toml").is_file()
+
+
+def test_ao_realisations_scale_with_integration_and_clip() -> None:
+    full = load_sim_config().profile("full")
+    opt, sci = full.realisations(0.2 * 10), full.realisations(0.5 * 50)
+    assert full.ao_realisations_min <= opt < sci == full.ao_realisations
+    assert full.realisations(1e-3) == full.ao_realisations_min
+    with pytest.raises(ValueError, match="unknown simulator profile 'medium'"):
+        load_sim_config().profile("medium")
