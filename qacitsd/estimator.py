@@ -351,94 +351,67 @@ class DifferentialIntensities:
     bad_fraction_outer: float
     n_bad: int                        # NaN/masked pixels of the frame touching a region
     flagged: bool = False             # a region lost more than max_bad_fraction of its area
-    flux_inner: float = math.nan      # region flux over F_psf (sky removed), usable area only
-    flux_outer: float = math.nan
+    flux_inner: float = math.nan      # region flux over F_psf (sky removed; bad pixels filled
+    flux_outer: float = math.nan      # from their mirror across the vertical split line)
 
 
-def _compensate_axis(
-    planes: FloatArray,
-    bad: npt.NDArray[np.bool_],
+def _mirror_fill(
+    data: FloatArray,
+    good: npt.NDArray[np.bool_],
     ii: npt.NDArray[np.intp],
     jj: npt.NDArray[np.intp],
     mirror_coord: float,
     axis: Literal["x", "y"],
-) -> None:
-    """Remove, at the mirror of each bad pixel across the split line, the area it held.
+) -> FloatArray:
+    """Value at the mirror point of each bad pixel (ii, jj) across the split line of `axis`.
 
-    planes: (2, 2, h, w) = region × (positive side, negative side) for this axis, edited in
-    place.  The mirror point of index k is 2·c − k (c = centre in box coordinates); it falls
-    between two pixels, which share the removal by linear interpolation.  A bad pixel's area
-    on the positive side is removed from the negative side there and vice versa, so both halves
-    lose exactly the same area.  Shares that land on bad pixels move to the good neighbour, and
-    to the nearest good pixel along the line when both neighbours are bad.
+    Dropping a bad pixel b together with the area it held, taken at its mirror point from the
+    opposite half (shared between the two pixels straddling that point by linear
+    interpolation), changes ΔI by exactly W_b · (interpolated value there), W_b = P_b − N_b:
+    so the drop is done by giving b that value.  Each half then loses the area A_b = P_b + N_b.
+    When a pixel holding the mirror point is bad, the interpolation uses the nearest good
+    pixels on either side of the point along the line instead.
     """
-    h, w = bad.shape
+    n_line = data.shape[1] if axis == "x" else data.shape[0]
     k = jj if axis == "x" else ii
-    mirror = 2.0 * mirror_coord - k.astype(np.float64)
+    other = ii if axis == "x" else jj
+    mirror = 2.0 * mirror_coord - k
     k0 = np.floor(mirror).astype(np.intp)
     frac = mirror - k0
     k1 = k0 + 1
-    n_line = w if axis == "x" else h
+    line_good = good if axis == "x" else good.T    # index as [other, k]
+    line_data = data if axis == "x" else data.T
 
-    def good_at(kk: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
-        inside = (kk >= 0) & (kk < n_line)
-        kc = np.clip(kk, 0, n_line - 1)
-        g = ~(bad[ii, kc] if axis == "x" else bad[kc, jj])
-        return inside & g
-
-    g0, g1 = good_at(k0), good_at(k1)
-    w0 = np.where(g0, 1.0 - frac, 0.0)
-    w1 = np.where(g1, frac, 0.0)
-    s = w0 + w1
-    # Both neighbours of the mirror point are good but the point sits exactly on one of them
-    # (frac 0 or 1) and that one is bad: the other one takes the share.
-    lone0 = (s == 0) & g0
-    lone1 = (s == 0) & g1 & ~lone0
-    w0 = np.where(lone0, 1.0, w0)
-    w1 = np.where(lone1, 1.0, w1)
-    s = w0 + w1
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w0 = np.where(s > 0, w0 / s, 0.0)
-        w1 = np.where(s > 0, w1 / s, 0.0)
-
-    # Areas held by the bad pixels: (region, side, n_bad)
-    held = planes[:, :, ii, jj]
-    removed_from = held[:, ::-1, :]  # positive-side area is removed from the negative side
-
-    def subtract(
-        idx_k: npt.NDArray[np.intp], share: FloatArray, sel: npt.NDArray[np.bool_]
-    ) -> None:
-        if not sel.any():
-            return
-        kk = idx_k[sel]
-        rows = ii[sel] if axis == "x" else kk
-        cols = kk if axis == "x" else jj[sel]
-        amount = removed_from[:, :, sel] * share[sel]
-        for r in range(2):
-            for side in range(2):
-                np.subtract.at(planes[r, side], (rows, cols), amount[r, side])
-
-    subtract(k0, w0, w0 > 0)
-    subtract(k1, w1, w1 > 0)
-
-    # Rare: both neighbours of the mirror point are bad.  Search outwards along the line.
-    unresolved = np.flatnonzero(s == 0)
-    for n in unresolved:
-        base = int(k0[n])
-        target = None
-        for step in range(1, n_line):
-            for cand in (base - step, base + 1 + step):
-                if 0 <= cand < n_line:
-                    is_bad = bad[ii[n], cand] if axis == "x" else bad[cand, jj[n]]
-                    if not is_bad:
-                        target = cand
-                        break
-            if target is not None:
-                break
-        if target is None:
-            continue
-        row, col = (int(ii[n]), target) if axis == "x" else (target, int(jj[n]))
-        planes[:, :, row, col] -= removed_from[:, :, n]
+    # The box has one pixel of padding, so k0 and k1 of a region pixel are always inside it.
+    ok = line_good[other, k0] & line_good[other, k1]
+    fill = np.empty(ii.size)
+    fill[ok] = (1.0 - frac[ok]) * line_data[other[ok], k0[ok]] + frac[ok] * line_data[
+        other[ok], k1[ok]
+    ]
+    # Rare: a pixel holding the mirror point is bad.  Interpolate linearly between the nearest
+    # good pixels below and above the point instead (symmetric about it when it is a pixel
+    # centre, so the exact-mirror case stays exact); at the end of a line, the nearest one.
+    for n in np.flatnonzero(~ok):
+        row, m = int(other[n]), float(mirror[n])
+        good_row = line_good[row]
+        lo = int(k0[n])
+        hi = lo if frac[n] == 0 else lo + 1
+        while lo >= 0 and not good_row[lo]:
+            lo -= 1
+        while hi < n_line and not good_row[hi]:
+            hi += 1
+        if frac[n] == 0 and lo >= 0 and hi < n_line and lo == hi:
+            fill[n] = line_data[row, lo]
+        elif lo >= 0 and hi < n_line:
+            t = (m - lo) / (hi - lo)
+            fill[n] = (1.0 - t) * line_data[row, lo] + t * line_data[row, hi]
+        elif lo >= 0:
+            fill[n] = line_data[row, lo]
+        elif hi < n_line:
+            fill[n] = line_data[row, hi]
+        else:
+            fill[n] = 0.0  # no good pixel on the whole line: the pair is simply lost
+    return fill
 
 
 def differential_intensities(
@@ -486,7 +459,6 @@ def differential_intensities(
     h, w = data.shape
     if not bad.any():
         sums = weights.signed @ data.reshape(h * w)
-        flux_in, flux_out = float(sums[4]), float(sums[5])
         return DifferentialIntensities(
             inner=(float(sums[0]) / fpsf, float(sums[1]) / fpsf),
             outer=(float(sums[2]) / fpsf, float(sums[3]) / fpsf),
@@ -494,47 +466,40 @@ def differential_intensities(
             bad_fraction_outer=0.0,
             n_bad=0,
             flagged=False,
-            flux_inner=flux_in / fpsf,
-            flux_outer=flux_out / fpsf,
+            flux_inner=float(sums[4]) / fpsf,
+            flux_outer=float(sums[5]) / fpsf,
         )
 
-    # Count only real frame pixels (not the out-of-frame padding) that touch a region.
-    x0, y0, x1, y1 = box
-    in_frame = np.zeros((h, w), dtype=np.bool_)
-    in_frame[max(0, -y0) : h - max(0, y1 - shape[0]), max(0, -x0) : w - max(0, x1 - shape[1])] = (
-        True
-    )
-    n_bad = int(np.count_nonzero(bad & weights.support & in_frame))
-
-    ii, jj = np.nonzero(bad)
+    # Bad pixels that hold area in a region; every bad pixel of the box refuses shares.
+    ii, jj = np.nonzero(bad & weights.support)
+    good = ~bad
     data = np.where(bad, 0.0, data)
-    results: dict[str, float] = {}
-    lost = np.zeros((2, 2))  # region × axis
-    for axis, (p, n) in (("x", (_PX, _NX)), ("y", (_PY, _NY))):
-        planes = np.array(weights.planes[:, [p, n]])  # (2, 2, h, w) copy
-        mirror_c = (cx - x0) if axis == "x" else (cy - y0)
-        _compensate_axis(planes, bad, ii, jj, mirror_c, axis)  # type: ignore[arg-type]
-        planes[:, :, ii, jj] = 0.0
-        a_idx = 0 if axis == "x" else 1
-        for r, name in enumerate(("inner", "outer")):
-            pos = float(np.sum(planes[r, 0] * data))
-            neg = float(np.sum(planes[r, 1] * data))
-            results[f"{name}_{axis}"] = (pos - neg) / fpsf
-            remaining = float(planes[r, 0].sum() + planes[r, 1].sum())
-            lost[r, a_idx] = max(0.0, 1.0 - remaining / weights.area[r])
-            if axis == "x":
-                results[f"flux_{name}"] = (pos + neg) / fpsf
-    bad_in = float(min(1.0, lost[0].max()))
-    bad_out = float(min(1.0, lost[1].max()))
+    x0, y0 = box[0], box[1]
+    in_frame = (ii + y0 >= 0) & (ii + y0 < shape[0]) & (jj + x0 >= 0) & (jj + x0 < shape[1])
+    n_bad = int(np.count_nonzero(in_frame))
+
+    data_x = data.copy()
+    data_x[ii, jj] = _mirror_fill(data, good, ii, jj, cx - x0, "x")
+    data_y = data
+    data_y[ii, jj] = _mirror_fill(data, good, ii, jj, cy - y0, "y")
+    sx = weights.signed @ data_x.reshape(h * w)
+    sy = weights.signed[[1, 3]] @ data_y.reshape(h * w)
+
+    # Each half loses the bad pixel's area and the same area at the mirror: 2 A_b in all.
+    p = weights.planes
+    lost_in = 2.0 * float(np.sum(p[0, _PX, ii, jj] + p[0, _NX, ii, jj])) / weights.area[0]
+    lost_out = 2.0 * float(np.sum(p[1, _PX, ii, jj] + p[1, _NX, ii, jj])) / weights.area[1]
+    bad_in = min(1.0, lost_in)
+    bad_out = min(1.0, lost_out)
     return DifferentialIntensities(
-        inner=(results["inner_x"], results["inner_y"]),
-        outer=(results["outer_x"], results["outer_y"]),
+        inner=(float(sx[0]) / fpsf, float(sy[0]) / fpsf),
+        outer=(float(sx[2]) / fpsf, float(sy[1]) / fpsf),
         bad_fraction_inner=bad_in,
         bad_fraction_outer=bad_out,
         n_bad=n_bad,
         flagged=bool(bad_in > max_bad_fraction or bad_out > max_bad_fraction),
-        flux_inner=results["flux_inner"],
-        flux_outer=results["flux_outer"],
+        flux_inner=float(sx[4]) / fpsf,
+        flux_outer=float(sx[5]) / fpsf,
     )
 
 
@@ -561,18 +526,51 @@ class TipTiltEstimate:
     reason: str = ""                  # why the estimate is not valid (empty when valid)
 
 
+def _real_cubic_roots(a: float, b: float, c: float, d: float) -> list[float]:
+    """Real roots of a·u³ + b·u² + c·u + d = 0 (closed form, Newton-polished; ~µs, no numpy)."""
+    if a == 0:
+        if b == 0:
+            return [] if c == 0 else [-d / c]
+        disc = c * c - 4 * b * d
+        if disc < 0:
+            return []
+        sq = math.sqrt(disc)
+        return [(-c - sq) / (2 * b), (-c + sq) / (2 * b)]
+    # Depressed cubic u = z − b/3a: z³ + p z + q = 0.
+    B, C, D = b / a, c / a, d / a
+    p = C - B * B / 3.0
+    q = 2.0 * B**3 / 27.0 - B * C / 3.0 + D
+    shift = -B / 3.0
+    disc = (q / 2.0) ** 2 + (p / 3.0) ** 3
+    if disc > 0:
+        sq = math.sqrt(disc)
+        z = math.copysign(abs(-q / 2.0 + sq) ** (1 / 3), -q / 2.0 + sq) + math.copysign(
+            abs(-q / 2.0 - sq) ** (1 / 3), -q / 2.0 - sq
+        )
+        zs = [z]
+    elif p == 0:
+        zs = [0.0]
+    else:
+        m = 2.0 * math.sqrt(-p / 3.0)
+        arg = max(-1.0, min(1.0, 3.0 * q / (p * m)))
+        theta = math.acos(arg) / 3.0
+        zs = [m * math.cos(theta - 2.0 * math.pi * k / 3.0) for k in range(3)]
+    roots = []
+    for z in zs:
+        u = z + shift
+        for _ in range(2):  # polish: the closed form loses digits near double roots
+            f = ((a * u + b) * u + c) * u + d
+            df = (3 * a * u + 2 * b) * u + c
+            if df == 0:
+                break
+            u -= f / df
+        roots.append(u)
+    return roots
+
+
 def _invert_inner(inner: InnerModel, s: float) -> list[float]:
     """Real roots t of a(t−x₀)³ + b(t−x₀)² + c(t−x₀) = s."""
-    coeffs = [inner.a, inner.b, inner.c, -s]
-    # Drop leading zeros so np.roots handles a degenerate (quadratic/linear) model.
-    while coeffs and coeffs[0] == 0:
-        coeffs.pop(0)
-    if len(coeffs) < 2:
-        return []
-    roots = np.roots(coeffs)
-    scale = max(1.0, float(np.abs(roots).max())) if roots.size else 1.0
-    real = roots[np.abs(roots.imag) <= 1e-7 * scale].real
-    return [float(u + inner.x0) for u in real]
+    return [u + inner.x0 for u in _real_cubic_roots(inner.a, inner.b, inner.c, -s)]
 
 
 def _inner_slope(inner: InnerModel, t: float) -> float:
@@ -599,48 +597,49 @@ def estimate_tiptilt(
     max_bad = model.max_bad_fraction
     outer_ok_px = di.bad_fraction_outer <= max_bad
     inner_ok_px = di.bad_fraction_inner <= max_bad
-    d_out = np.array(di.outer, dtype=np.float64)
-    d_in = np.array(di.inner, dtype=np.float64)
+    nan2 = (math.nan, math.nan)
 
-    # Outer linear inversion.
+    # Outer linear inversion (plain floats: this runs once per frame, numpy calls cost more).
+    dox, doy = di.outer
     if model.response is not None:
-        m = model.response.as_array()
-        t_out = np.linalg.solve(m, d_out - np.array(model.response.offset))
-        slope_out = float(math.sqrt(abs(np.linalg.det(m))))
+        (m00, m01), (m10, m11) = model.response.matrix
+        bx, by = model.response.offset
+        det = m00 * m11 - m01 * m10
+        ex, ey = dox - bx, doy - by
+        t_out = ((m11 * ex - m01 * ey) / det, (-m10 * ex + m00 * ey) / det)
+        slope_out = math.sqrt(abs(det))
     else:
-        t_out = (d_out - model.outer.b) / model.outer.a
+        t_out = ((dox - model.outer.b) / model.outer.a, (doy - model.outer.b) / model.outer.a)
         slope_out = abs(model.outer.a)
-    amp_out = float(np.hypot(*t_out))
-    outer_finite = bool(np.all(np.isfinite(t_out)))
+    amp_out = math.hypot(*t_out)
+    outer_finite = math.isfinite(amp_out)
     outer_in_range = outer_finite and amp_out <= model.outer_range_lod
     outer_valid = outer_finite and outer_ok_px and amp_out <= model.max_valid_lod
 
     # Inner cubic inversion along the ΔI direction.
-    amp_di = float(np.hypot(*d_in))
-    if np.all(np.isfinite(d_in)):
+    dix, diy = di.inner
+    amp_di = math.hypot(dix, diy)
+    roots: list[float] = []
+    u = (1.0, 0.0)
+    if math.isfinite(amp_di):
         if amp_di > 0:
-            u = d_in / amp_di
+            u = (dix / amp_di, diy / amp_di)
         elif outer_valid and amp_out > 0:
-            u = t_out / amp_out
-        else:
-            u = np.array([1.0, 0.0])
+            u = (t_out[0] / amp_out, t_out[1] / amp_out)
         roots = _invert_inner(model.inner, amp_di)
-    else:
-        u, roots = np.array([1.0, 0.0]), []
     if roots:
-        candidates = [r * u for r in roots]
+        cands = [(r * u[0], r * u[1]) for r in roots]
         if outer_valid:
-            dist = [float(np.hypot(*(c - t_out))) for c in candidates]
-            k = int(np.argmin(dist))
+            k = min(range(len(cands)),
+                    key=lambda i: math.hypot(cands[i][0] - t_out[0], cands[i][1] - t_out[1]))
         else:
-            k = int(np.argmin([abs(r) for r in roots]))
-        t_in = candidates[k]
+            k = min(range(len(roots)), key=lambda i: abs(roots[i]))
+        t_in = cands[k]
         slope_in = abs(_inner_slope(model.inner, roots[k]))
     else:
-        t_in = np.array([math.nan, math.nan])
-        slope_in = 0.0
-    amp_in = float(np.hypot(*t_in))
-    inner_finite = bool(np.all(np.isfinite(t_in)))
+        t_in, slope_in = nan2, 0.0
+    amp_in = math.hypot(*t_in)
+    inner_finite = math.isfinite(amp_in)
     inner_in_range = inner_finite and amp_in <= model.inner_range_lod
     inner_valid = inner_finite and inner_ok_px and inner_in_range
 
@@ -648,11 +647,15 @@ def estimate_tiptilt(
     w_out = slope_out**2 if outer_valid and outer_in_range else 0.0
     w_in = slope_in**2 if inner_valid else 0.0
     if w_out + w_in > 0:
-        t_comb = (w_out * np.nan_to_num(t_out) + w_in * np.nan_to_num(t_in)) / (w_out + w_in)
+        wsum = w_out + w_in
+        t_comb = tuple(
+            ((w_out * to if w_out else 0.0) + (w_in * ti if w_in else 0.0)) / wsum
+            for to, ti in zip(t_out, t_in, strict=True)
+        )
     elif outer_valid:
         t_comb = t_out
     else:
-        t_comb = np.array([math.nan, math.nan])
+        t_comb = nan2
 
     if combine == "combined":
         tt, source = t_comb, "combined"
@@ -663,28 +666,25 @@ def estimate_tiptilt(
 
     bad_fraction = max(di.bad_fraction_inner, di.bad_fraction_outer)
     reasons = []
-    if not np.all(np.isfinite(tt)):
+    amp_tt = math.hypot(*tt)
+    if not math.isfinite(amp_tt):
         reasons.append("no finite estimate")
-    elif float(np.hypot(*tt)) > model.max_valid_lod:
+    elif amp_tt > model.max_valid_lod:
         reasons.append(f"|tt| beyond max_valid_lod={model.max_valid_lod:g}")
     if source in ("outer", "combined") and not outer_ok_px:
         reasons.append(f"outer region lost {di.bad_fraction_outer:.0%} of its area")
     if source in ("inner", "combined") and not inner_ok_px:
         reasons.append(f"inner region lost {di.bad_fraction_inner:.0%} of its area")
-    valid = not reasons
-
-    def pair(v: np.ndarray) -> tuple[float, float]:
-        return (float(v[0]), float(v[1]))
 
     return TipTiltEstimate(
-        tt_inner=pair(t_in),
-        tt_outer=pair(t_out),
-        tt=pair(tt),
-        valid=valid,
+        tt_inner=(float(t_in[0]), float(t_in[1])),
+        tt_outer=(float(t_out[0]), float(t_out[1])),
+        tt=(float(tt[0]), float(tt[1])),
+        valid=not reasons,
         inner_in_range=bool(inner_in_range),
         outer_in_range=bool(outer_in_range),
         bad_fraction=float(bad_fraction),
-        tt_combined=pair(t_comb),
+        tt_combined=(float(t_comb[0]), float(t_comb[1])),
         inner_valid=bool(inner_valid),
         outer_valid=bool(outer_valid),
         source=source,

@@ -54,9 +54,15 @@ def test_uniform_image_with_nans_stays_zero(
 
 
 @SETTINGS
-@given(bad=bad_sets, corner=st.booleans(), cx=st.integers(29, 34), cy=st.integers(29, 34))
+@given(
+    bad=bad_sets,
+    corner=st.booleans(),
+    cx=st.integers(29, 34),
+    cy=st.integers(29, 34),
+    paired=st.integers(0, 3),
+)
 def test_exactly_symmetric_image_with_nans_stays_exactly_zero(
-    bad: list[tuple[int, int]], corner: bool, cx: int, cy: int
+    bad: list[tuple[int, int]], corner: bool, cx: int, cy: int, paired: int
 ) -> None:
     # Centre on a pixel centre or a pixel corner: the mirror of a pixel is a pixel, so a
     # mirror-symmetric image gives ΔI = 0 to round-off, NaNs or not.
@@ -66,6 +72,15 @@ def test_exactly_symmetric_image_with_nans_stays_exactly_zero(
     cols = np.clip(np.rint(2 * c[0] - np.arange(SHAPE[1])).astype(int), 0, SHAPE[1] - 1)
     rows = np.clip(np.rint(2 * c[1] - np.arange(SHAPE[0])).astype(int), 0, SHAPE[0] - 1)
     sym = base + base[:, cols] + base[rows, :] + base[rows][:, cols]
+    # Also bad pixels whose mirror is bad (and its neighbours): the fall-backs stay symmetric.
+    if paired:
+        extra = []
+        for r, q in bad[: len(bad) // 2]:
+            if paired & 1:
+                extra.append((r, int(cols[q])))
+            if paired & 2:
+                extra.append((int(rows[r]), q))
+        bad = sorted(set(bad) | set(extra))
     di = differential_intensities(with_nans(sym, bad), c, LOD, 1.0)
     assert np.allclose(di.inner, 0.0, atol=1e-9)
     assert np.allclose(di.outer, 0.0, atol=1e-9)
@@ -107,3 +122,14 @@ def test_mask_equals_nan(bad: list[tuple[int, int]], fx: float, fy: float) -> No
     b = differential_intensities(with_nans(image, bad), center, LOD, 1.0)
     assert a == b
     assert a.n_bad <= len(bad)
+
+
+def test_bad_pixel_whose_mirror_and_neighbours_are_bad() -> None:
+    # Centre on a pixel centre; a bad run of 3 pixels on the right and its mirror run.
+    c = (32.0, 32.0)
+    yy, xx = np.mgrid[: SHAPE[0], : SHAPE[1]]
+    sym = np.cos((xx - c[0]) / 3.0) + 0.1 * (yy - c[1]) ** 2
+    bad = [(34, 40), (34, 41), (34, 42), (34, 22), (34, 23), (34, 24)]
+    di = differential_intensities(with_nans(sym, bad), c, LOD, 1.0)
+    assert abs(di.inner[0]) < 1e-9 and abs(di.outer[0]) < 1e-9
+    assert di.n_bad == 6
