@@ -344,6 +344,7 @@ def convergence_table(quick: bool) -> dict[str, Any]:
         variants.append(("fast, double precision",
                          replace(SAMPLING_PROFILES["fast"], single_precision=False)))
         variants.append(("default", SAMPLING_PROFILES["default"]))
+        variants.append(("precise", SAMPLING_PROFILES["precise"]))
         variants.append(("fast", SAMPLING_PROFILES["fast"]))
         for name, samp in _sim_toml_profiles().items():
             variants.append((f"sim.toml {name}", samp))

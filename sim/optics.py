@@ -41,20 +41,23 @@ class OpticsSampling:
 
     pupil_px: int = 256
     pupil_supersample: int = 8
-    vortex_q: int = 64
+    vortex_q: int = 8
     vortex_scaling_factor: int = 4
     vortex_window_size: int = 32
     patch_px: int = 128
     single_precision: bool = False  # complex64 propagation: ≈ 2× faster, ΔI agrees to ~1e-6
 
 
-# Named sampling profiles.  "default" sits within 2 % of "converged" on the QACITS slopes
-# (measured by `qacits-sim characterize`, see docs/simulator-vs-paper.md); "fast" is for tests.
+# Named sampling profiles, measured by `qacits-sim characterize` (docs/simulator-vs-paper.md):
+# "default" sits within 2 % of "converged" on the QACITS slopes (outer a +1.6 %, inner c
+# +0.6 %), "precise" within 0.1 %, "fast" (tests) within 4 %.  Pupil pixels and their
+# supersampling dominate; vortex_q beyond 4 changes nothing at charge 2.
 SAMPLING_PROFILES: dict[str, OpticsSampling] = {
-    "fast": OpticsSampling(pupil_px=128, pupil_supersample=4, vortex_q=32,
+    "fast": OpticsSampling(pupil_px=128, pupil_supersample=4, vortex_q=8,
                            vortex_scaling_factor=4, vortex_window_size=16, patch_px=96,
                            single_precision=True),
     "default": OpticsSampling(),
+    "precise": OpticsSampling(pupil_px=384),
     "converged": OpticsSampling(pupil_px=512, pupil_supersample=8, vortex_q=1024,
                                 vortex_scaling_factor=4, vortex_window_size=32, patch_px=128),
 }
