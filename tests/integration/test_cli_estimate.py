@@ -16,7 +16,7 @@ from scipy.special import erf
 
 from qacitsd.cli import main
 from qacitsd.estimator import differential_intensities, estimate_tiptilt, psf_flux
-from qacitsd.model import default_model_path, load_model
+from qacitsd.model import default_model_path, load_model, paper_ideal_model, save_model
 
 LOD = 9.0
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -156,8 +156,8 @@ def test_bad_input_is_one_line_and_nonzero(files, tmp_path: pathlib.Path, case: 
         center = ["300", "10"]
     elif case == "model":
         bad = tmp_path / "bad.toml"
-        bad.write_text(default_model_path().read_text().replace("[outer]\na = 0.104",
-                                                                "[outer]\na = -1"))
+        save_model(paper_ideal_model(), bad)
+        bad.write_text(bad.read_text().replace("[outer]\na = 0.104", "[outer]\na = -1"))
         extra += ["--model", str(bad)]
     elif case == "psf_at":
         extra = ["--psf", str(files["psf"])]

@@ -29,7 +29,8 @@ N_SIGMA = 4.0
 # ---------------------------------------------------------------- files
 
 
-def test_default_model_is_the_paper_ideal_row() -> None:
+def test_default_model_file_loads_and_states_its_normaliser() -> None:
+    # The shipped file starts as the paper's ideal row; `qacits-sim characterize` rewrites it.
     path = default_model_path()
     assert path.name == "keck-nirc2-lp.toml" and path.parent.name == "models"
     model = load_model(path)
@@ -64,7 +65,9 @@ def test_save_load_roundtrip_with_response(tmp_path: pathlib.Path) -> None:
     # Stable output: saving the loaded model again gives the same bytes.
     save_model(load_model(path), tmp_path / "again.toml")
     assert (tmp_path / "again.toml").read_text() == text
-    assert load_model(default_model_path()).outer == base.outer
+    # The paper's row survives a round trip too.
+    save_model(base, tmp_path / "paper.toml")
+    assert load_model(tmp_path / "paper.toml") == base
 
 
 @pytest.mark.parametrize(
@@ -81,8 +84,11 @@ def test_save_load_roundtrip_with_response(tmp_path: pathlib.Path) -> None:
     ],
 )
 def test_bad_model_files_name_file_and_key(tmp_path: pathlib.Path, edit, match: str) -> None:
-    text = default_model_path().read_text()
+    good = tmp_path / "good.toml"
+    save_model(paper_ideal_model(), good)  # known text, whatever the shipped file holds now
+    text = good.read_text()
     path = tmp_path / "bad.toml"
+    assert edit(text) != text
     path.write_text(edit(text))
     with pytest.raises(ModelFileError, match=match) as info:
         load_model(path)
