@@ -149,13 +149,17 @@ class World:
         """Validate and store the camera set-up; ValueError says what is allowed."""
         inst = self.config.instrument
         n_full = inst.full_frame_px
+        for name, value in (("subarray", subarray), ("coadds", coadds), ("sampmode", sampmode),
+                            ("itime_s", itime_s)):
+            if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+                raise ValueError(f"{name} must be a number, got {value!r}")
         if int(subarray) != subarray or int(subarray) not in inst.subarrays:
             raise ValueError(f"subarray must be one of {list(inst.subarrays)} px, got {subarray!r}")
         subarray = int(subarray)
-        if isinstance(coadds, bool) or int(coadds) != coadds or not 1 <= coadds <= inst.max_coadds:
+        if int(coadds) != coadds or not 1 <= coadds <= inst.max_coadds:
             raise ValueError(f"coadds must be an integer in [1, {inst.max_coadds}], got {coadds!r}")
         min_it = inst.min_itime_s.get(str(subarray), 0.0)
-        if not (isinstance(itime_s, int | float) and math.isfinite(itime_s)):
+        if not math.isfinite(itime_s):
             raise ValueError(f"itime_s must be a finite number, got {itime_s!r}")
         if not min_it <= itime_s <= inst.max_itime_s:
             raise ValueError(
@@ -167,7 +171,12 @@ class World:
         if subarray_center is None:
             cx = cy = (n_full - 1) / 2.0
         else:
-            cx, cy = (float(v) for v in subarray_center)
+            try:
+                cx, cy = (float(v) for v in subarray_center)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"subarray_center must be (x, y) in full-frame px, got {subarray_center!r}"
+                ) from None
             if not (math.isfinite(cx) and math.isfinite(cy)):
                 raise ValueError(f"subarray_center must be finite, got {subarray_center!r}")
         # Python round (half to even), as sim.detector.subarray_origin does.

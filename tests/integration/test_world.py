@@ -73,6 +73,9 @@ def test_durations_follow_the_overhead_model(cfg) -> None:
         ({"coadds": 0}, "coadds"),
         ({"sampmode": 1}, "sampmode"),
         ({"subarray": 512, "subarray_center": (100.0, 511.5)}, "leaves the 1024 px detector"),
+        ({"coadds": None}, "coadds must be a number"),
+        ({"itime_s": float("inf")}, "finite"),
+        ({"subarray_center": (1.0,)}, "subarray_center"),
     ],
 )
 def test_configure_rejects_what_nirc2_cannot_do(cfg, kwargs, match) -> None:
