@@ -372,10 +372,13 @@ Handler = Callable[[ServerRequest], Awaitable[Any]]
 
 @dataclass(frozen=True)
 class Command:
-    """A handler plus an optional guess of its wall duration, announced in the ack."""
+    """A handler, an optional guess of its wall duration (announced in the ack), and whether
+    it is immediate: an immediate command (ping, status, …) answers at once with its final
+    reply, which doubles as the ack, saving one message per round trip."""
 
     handler: Handler
     eta_s: Callable[[ServerRequest], float | None] | None = None
+    immediate: bool = False
 
 
 @dataclass
@@ -406,7 +409,7 @@ class RequestServer:
         self.commands: dict[str, Command] = {
             k: v if isinstance(v, Command) else Command(v) for k, v in handlers.items()
         }
-        self.commands.setdefault("ping", Command(self._ping))
+        self.commands.setdefault("ping", Command(self._ping, immediate=True))
         self.memory_size = memory_size
         self.memory_bytes = memory_bytes
         self.max_message_bytes = max_message_bytes
@@ -498,21 +501,24 @@ class RequestServer:
         envelope = [f.bytes for f in frames[:n_env]]
         body = frames[n_env:]
         total = sum(len(f) for f in body)
-        header_raw = body[1].bytes if len(body) > 1 and len(body[1]) <= 65536 else b""
-        rid_guess = _guess_id(header_raw) if header_raw else None
+
+        def rid_guess() -> str | None:   # only on the error paths: it parses the JSON
+            ok = len(body) > 1 and len(body[1]) <= 65536
+            return _guess_id(body[1].bytes) if ok else None
+
         if total > self.max_message_bytes:
-            await self._error(envelope, rid_guess, TOO_LARGE,
+            await self._error(envelope, rid_guess(), TOO_LARGE,
                               f"message is {total} bytes, limit {self.max_message_bytes}")
             return
         if len(body) < 2 or len(body) > 3:
-            await self._error(envelope, rid_guess, BAD_MESSAGE,
+            await self._error(envelope, rid_guess(), BAD_MESSAGE,
                               f"{len(body)} frames after the envelope, expected 2 or 3 "
                               "([tag/version, JSON header, (payload)])")
             return
         try:
             parse_tag(body[0].buffer)
         except ProtocolError as exc:
-            await self._error(envelope, rid_guess, exc.code, exc.message)
+            await self._error(envelope, rid_guess(), exc.code, exc.message)
             return
         if len(body[1]) > self.max_header_bytes:
             await self._error(envelope, None, TOO_LARGE,
@@ -562,11 +568,30 @@ class RequestServer:
                 eta = command.eta_s(sreq)
         entry = _Entry(command=req.command, waiters=[envelope])
         self._memory[req.id] = entry
-        await self._send(envelope, encode(AckHeader(id=req.id, command=req.command, eta_s=eta)))
+        if command.immediate:
+            await self._run(entry, command, sreq, inline=True)   # quick: no task, no ack
+            return
         entry.task = asyncio.create_task(self._run(entry, command, sreq))
+        # The ack goes out in this same loop pass, right after the handler's first step: if
+        # the handler finished without suspending, its final reply is already on the wire and
+        # serves as the ack (one message saved); otherwise the ack precedes the reply.
+        ack = encode(AckHeader(id=req.id, command=req.command, eta_s=eta))
+        asyncio.get_running_loop().call_soon(self._ack_unless_done, entry, envelope, ack)
 
-    async def _run(self, entry: _Entry, command: Command, req: ServerRequest) -> None:
-        log = self.log.bind(request_id=req.id, command=req.command)
+    def _ack_unless_done(self, entry: _Entry, envelope: list[bytes], ack: list[Part]) -> None:
+        if entry.reply is not None:
+            return
+        sent = self.socket.send_multipart([*envelope, *ack], copy=False)
+        sent.add_done_callback(self._log_send_failure)
+
+    def _log_send_failure(self, fut: asyncio.Future[Any]) -> None:
+        if not fut.cancelled() and fut.exception() is not None:
+            self.log.warning("send_failed", error=str(fut.exception()))
+
+    async def _run(self, entry: _Entry, command: Command, req: ServerRequest, *,
+                   inline: bool = False) -> None:
+        log = self.log
+        ids = {"request_id": req.id, "command": req.command}   # bound per line: cheap path
         self.runs[req.command] += 1
         try:
             value = await command.handler(req)
@@ -574,24 +599,25 @@ class RequestServer:
                 frames = encode(ReplyHeader(id=req.id, ok=True, result=value.value), value.array)
             else:
                 frames = encode(ReplyHeader(id=req.id, ok=True, result=value))
-            log.debug("request_done")
         except asyncio.CancelledError:
+            if inline:   # the serve loop itself is being cancelled
+                raise
             frames = encode(ReplyHeader(id=req.id, ok=False, error=ErrorInfo(
                 code=ABORTED, message=f"{req.command} aborted")))
-            log.info("request_aborted")
+            log.info("request_aborted", **ids)
         except CommandError as exc:
             frames = encode(ReplyHeader(id=req.id, ok=False,
                                         error=ErrorInfo(code=exc.code, message=exc.message)))
-            log.warning("request_failed", code=exc.code, reason=exc.message)
+            log.warning("request_failed", code=exc.code, reason=exc.message, **ids)
         except (ValueError, TypeError, ValidationError) as exc:
             msg = _summary(exc) if isinstance(exc, ValidationError) else str(exc)
             frames = encode(ReplyHeader(id=req.id, ok=False,
                                         error=ErrorInfo(code=INVALID_ARGUMENT, message=msg)))
-            log.warning("request_invalid", reason=msg)
+            log.warning("request_invalid", reason=msg, **ids)
         except Exception as exc:
             frames = encode(ReplyHeader(id=req.id, ok=False, error=ErrorInfo(
                 code=INTERNAL, message=f"{type(exc).__name__}: {exc}")))
-            log.exception("request_crashed")
+            log.exception("request_crashed", **ids)
         entry.reply = frames
         entry.task = None
         entry.nbytes = sum(_nbytes(f) for f in frames)
@@ -599,13 +625,13 @@ class RequestServer:
         waiters, entry.waiters = entry.waiters, []
         if self.drop_replies[req.command] > 0:
             self.drop_replies[req.command] -= 1
-            log.warning("reply_dropped_by_fault_injection")
+            log.warning("reply_dropped_by_fault_injection", **ids)
         else:
             for env in waiters:
                 try:
                     await self._send(env, frames)
                 except zmq.ZMQError as exc:
-                    log.warning("send_failed", error=str(exc))
+                    log.warning("send_failed", error=str(exc), **ids)
         self._evict()
 
     def _evict(self) -> None:
@@ -642,8 +668,8 @@ class Reply:
 @dataclass
 class _Pending:
     reply: asyncio.Future[tuple[ReplyHeader, np.ndarray | None]]
-    ack: asyncio.Future[float | None]
-    ack_time: float = 0.0
+    deadline: float               # loop time; an ack pushes it to ack + eta + timeout
+    timeout_s: float
     acked_ever: bool = False
 
 
@@ -700,10 +726,11 @@ class RequestClient:
                 self.log.debug("unmatched_reply", request_id=header.id, kind=header.kind)
                 continue
             if isinstance(header, AckHeader):
-                if not pending.ack.done():
-                    pending.ack_time = loop.time()
+                if not pending.acked_ever:
+                    # extend the deadline without waking the caller: one wake-up per request
                     pending.acked_ever = True
-                    pending.ack.set_result(header.eta_s)
+                    pending.deadline = max(pending.deadline, loop.time() + (header.eta_s or 0.0)
+                                           + pending.timeout_s)
             elif not pending.reply.done():
                 pending.acked_ever = True
                 pending.reply.set_result((header, array))
@@ -746,15 +773,21 @@ class RequestClient:
         acked = False
         try:
             for attempt in range(1, attempts + 1):
-                pending = _Pending(reply=loop.create_future(), ack=loop.create_future())
+                pending = _Pending(reply=loop.create_future(), deadline=loop.time() + timeout,
+                                   timeout_s=timeout)
                 self._pending[rid] = pending
                 sock = self._ensure()
+                sent = sock.send_multipart(frames, copy=False)
+                got = None
                 try:
-                    await asyncio.wait_for(sock.send_multipart(frames, copy=False), timeout)
+                    if not sent.done():   # only at the high-water mark: bound the wait
+                        await asyncio.wait_for(sent, timeout)
+                    else:
+                        sent.result()
                 except TimeoutError:
-                    got = None
+                    pass
                 else:
-                    got = await self._await_reply(pending, timeout)
+                    got = await self._await_reply(pending)
                 acked = acked or pending.acked_ever
                 if got is not None:
                     header, payload = got
@@ -774,20 +807,12 @@ class RequestClient:
             self._pending.pop(rid, None)
 
     async def _await_reply(
-        self, pending: _Pending, timeout_s: float
+        self, pending: _Pending
     ) -> tuple[ReplyHeader, np.ndarray | None] | None:
         loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
-        extended = False
-        while True:
-            if pending.reply.done():
-                return pending.reply.result()
-            if pending.ack.done() and not extended:
-                extended = True
-                eta = pending.ack.result() or 0.0
-                deadline = max(deadline, pending.ack_time + eta + timeout_s)
-            remaining = deadline - loop.time()
+        while not pending.reply.done():
+            remaining = pending.deadline - loop.time()
             if remaining <= 0:
                 return None
-            waits = {pending.reply} if extended else {pending.reply, pending.ack}
-            await asyncio.wait(waits, timeout=remaining, return_when=asyncio.FIRST_COMPLETED)
+            await asyncio.wait((pending.reply,), timeout=remaining)
+        return pending.reply.result()

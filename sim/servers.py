@@ -180,8 +180,8 @@ class Observatory:
     def camera_handlers(self) -> dict[str, Command]:
         """Handler table of the camera server."""
         return {
-            "ping": Command(self.ping),
-            "status": Command(self.camera_status),
+            "ping": Command(self.ping, immediate=True),
+            "status": Command(self.camera_status, immediate=True),
             "configure": Command(self.configure),
             "expose": Command(self.expose, eta_s=self._expose_eta),
             "abort": Command(self.abort),
@@ -269,9 +269,9 @@ class Observatory:
     def telescope_handlers(self) -> dict[str, Command]:
         """Handler table of the telescope server."""
         return {
-            "ping": Command(self.ping),
-            "status": Command(self.telescope_status),
-            "position": Command(self.position),
+            "ping": Command(self.ping, immediate=True),
+            "status": Command(self.telescope_status, immediate=True),
+            "position": Command(self.position, immediate=True),
             "offset": Command(self.offset, eta_s=lambda r: (
                 self.sim_config.instrument.settle_s * self.clock.time_scale)),
         }
@@ -306,8 +306,8 @@ class Observatory:
     def control_handlers(self) -> dict[str, Command]:
         """Handler table of the sim-only control server."""
         return {
-            "ping": Command(self.ping),
-            "truth": Command(self.truth),
+            "ping": Command(self.ping, immediate=True),
+            "truth": Command(self.truth, immediate=True),
             "scenario": Command(self.scenario),
             "inject": Command(self.inject),
             "wait": Command(self.wait),

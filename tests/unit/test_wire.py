@@ -107,6 +107,7 @@ class Harness:
         handlers = {
             "echo": self.echo,
             "slow": Command(self.slow, eta_s=lambda r: 0.0),
+            "sleepy": Command(self.sleepy, eta_s=lambda r: 0.5),
             "fail": self.fail,
             "bad_arg": self.bad_arg,
             "crash": self.crash,
@@ -124,6 +125,10 @@ class Harness:
         self.calls.append(req.id)
         await self.release.wait()
         return {"done": True}
+
+    async def sleepy(self, req: ServerRequest) -> Any:
+        await asyncio.sleep(0.01)
+        return {"slept": True}
 
     async def fail(self, req: ServerRequest) -> Any:
         raise CommandError("busy", "try later")
@@ -167,6 +172,13 @@ async def recv(sock: zmq.asyncio.Socket) -> tuple[Any, np.ndarray | None]:
     return wire.decode_server_message(frames)
 
 
+async def recv_reply(sock: zmq.asyncio.Socket) -> Any:
+    """The next final reply, skipping acks."""
+    while (msg := (await recv(sock))[0]).kind != "reply":
+        pass
+    return msg
+
+
 async def test_ack_then_reply_and_zero_copy_array(harness: Harness, ctx: zmq.asyncio.Context
                                                   ) -> None:
     client = RequestClient(harness.endpoint, name="cli", context=ctx, timeout_s=2)
@@ -176,12 +188,17 @@ async def test_ack_then_reply_and_zero_copy_array(harness: Harness, ctx: zmq.asy
     assert reply.array is not None and not reply.array.flags.owndata
     np.testing.assert_array_equal(reply.array, arr * 2)
     raw = harness.raw()
-    rid, frames = wire.encode_request("echo", {"x": 1})
+    rid, frames = wire.encode_request("sleepy", {"x": 1})
     await raw.send_multipart(frames)
     ack, _ = await recv(raw)
     final, _ = await recv(raw)
-    assert (ack.kind, ack.id) == ("ack", rid)
-    assert (final.kind, final.ok, final.result) == ("reply", True, {"args": {"x": 1}})
+    assert (ack.kind, ack.id, ack.eta_s) == ("ack", rid, 0.5)
+    assert (final.kind, final.ok, final.result) == ("reply", True, {"slept": True})
+    # a handler that finishes without suspending: its final reply doubles as the ack
+    rid, frames = wire.encode_request("echo", {"x": 1})
+    await raw.send_multipart(frames)
+    final, _ = await recv(raw)
+    assert (final.kind, final.id, final.result) == ("reply", rid, {"args": {"x": 1}})
     client.close()
     raw.close()
 
@@ -190,8 +207,7 @@ async def test_repeated_finished_id_is_answered_from_memory(harness: Harness) ->
     raw = harness.raw()
     rid, frames = wire.encode_request("echo", {"n": 1})
     await raw.send_multipart(frames)
-    await recv(raw)
-    first, _ = await recv(raw)
+    first = await recv_reply(raw)
     await raw.send_multipart(frames)
     again, _ = await recv(raw)
     assert again.kind == "reply" and again.result == first.result
@@ -219,8 +235,7 @@ async def test_same_id_other_command_is_refused(harness: Harness) -> None:
     raw = harness.raw()
     rid, frames = wire.encode_request("echo")
     await raw.send_multipart(frames)
-    await recv(raw)
-    await recv(raw)
+    await recv_reply(raw)
     _, frames2 = wire.encode_request("fail", request_id=rid)
     await raw.send_multipart(frames2)
     reply, _ = await recv(raw)
@@ -292,7 +307,7 @@ async def test_oversized_header_and_message_are_refused(harness: Harness) -> Non
     assert reply.error.code == wire.TOO_LARGE
     _rid, frames = wire.encode_request("echo")
     await raw.send_multipart(frames)
-    assert (await recv(raw))[0].kind == "ack"   # still serving
+    assert (await recv_reply(raw)).ok   # still serving
     raw.close()
 
 

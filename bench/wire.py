@@ -1,0 +1,307 @@
+"""Wire benchmark: small-request round trip and 1024² float32 frame transfer vs plain REQ/REP.
+
+Run: .venv/bin/python bench/wire.py [--n-small 3000] [--n-frames 150] [--out PATH]
+
+A server subprocess serves a preallocated frame on tcp loopback through the project's
+RequestServer (ROUTER; final reply with the frame as a zero-copy payload; the ack is elided when
+the handler answers without suspending, and sent first when it suspends, as a real exposure
+does: both are measured), through a plain pyzmq REP socket and a plain asyncio ROUTER.  The
+client measures, in the same run and interleaved in rounds, the project's path end to end
+(ZmqCamera.ping / ZmqCamera.expose → Frame with a numpy array) and plain REQ/REP
+(recv(copy=False) + np.frombuffer).  Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import subprocess
+import sys
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zmq
+import zmq.asyncio
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from instruments.wire import Command, RequestServer, Result, ServerRequest  # noqa: E402
+from instruments.zmq_camera import ZmqCamera  # noqa: E402
+
+SHAPE = (1024, 1024)
+TARGET_OVERHEAD = 0.20
+
+
+# ------------------------------------------------------------------------------ server process
+
+
+def _frame() -> np.ndarray:
+    return np.random.default_rng(1).normal(1000.0, 30.0, SHAPE).astype(np.float32)
+
+
+def _meta() -> dict[str, Any]:
+    header = {f"KEY{i:04d}": float(i) for i in range(40)}
+    header.update({"DATE-OBS": "2015-10-25T06:50:00.000", "ITIME": 0.5, "COADDS": 50})
+    return {"origin_px": [0, 0], "itime_s": 0.5, "coadds": 50, "subarray": 1024, "sampmode": 2,
+            "start_s": 0.0, "start_utc": "2015-10-25T06:50:00+00:00", "duration_s": 46.0,
+            "header": header}
+
+
+def _rep_thread(ctx: zmq.Context[Any], endpoint: str, frame: np.ndarray,
+                ready: threading.Event, port: list[str]) -> None:
+    sock = ctx.socket(zmq.REP)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.bind(endpoint)
+    port.append(sock.getsockopt_string(zmq.LAST_ENDPOINT))
+    ready.set()
+    small = b"x" * 64
+    while True:
+        try:
+            msg = sock.recv()
+        except zmq.ContextTerminated:
+            break
+        if msg == b"frame":
+            sock.send(frame, copy=False)
+        else:
+            sock.send(small)
+    sock.close(0)
+
+
+async def _serve() -> None:
+    frame = _frame()
+    meta = _meta()
+    ctx = zmq.asyncio.Context()
+    sync_ctx = zmq.Context()
+    ready, rep_ep = threading.Event(), []
+    threading.Thread(target=_rep_thread, args=(sync_ctx, "tcp://127.0.0.1:*", frame, ready,
+                                               rep_ep), daemon=True).start()
+
+    async def expose(req: ServerRequest) -> Result:
+        return Result(meta, frame)
+
+    async def expose_yield(req: ServerRequest) -> Result:
+        await asyncio.sleep(0)   # suspends, as a real exposure does: the ack goes out first
+        return Result(meta, frame)
+
+    server = RequestServer.bind(ctx, "tcp://127.0.0.1:*",
+                                {"expose": Command(expose), "expose_yield": Command(expose_yield)},
+                                name="bench")
+    ready.wait(10)
+    raw = ctx.socket(zmq.ROUTER)
+    raw.setsockopt(zmq.LINGER, 0)
+    raw.bind("tcp://127.0.0.1:*")
+
+    async def raw_loop() -> None:
+        while True:
+            msg = await raw.recv_multipart(copy=False)
+            await raw.send_multipart([msg[0], b"QACITS/1", b"{}", frame], copy=False)
+
+    sys.stdout.write(json.dumps({"wire": server.endpoint, "plain": rep_ep[0],
+                                 "raw": raw.getsockopt_string(zmq.LAST_ENDPOINT)}) + "\n")
+    sys.stdout.flush()
+    raw_task = asyncio.create_task(raw_loop())
+    task = asyncio.create_task(server.serve())
+    await asyncio.get_running_loop().run_in_executor(None, sys.stdin.read)   # until EOF
+    task.cancel()
+    raw_task.cancel()
+    raw.close(0)
+    await server.close()
+    ctx.term()
+
+
+# ------------------------------------------------------------------------------ client
+
+
+def _pct(samples: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(samples), q))
+
+
+async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
+                   rounds: int) -> dict[str, Any]:
+    # logs of the wire layer go to stderr only at warning level
+    from qacitsd.logs import configure_logging
+
+    configure_logging("warning")
+    cam = ZmqCamera(endpoints["wire"], timeout_s=10)
+    sctx = zmq.Context()
+    req = sctx.socket(zmq.REQ)
+    req.setsockopt(zmq.LINGER, 0)
+    req.connect(endpoints["plain"])
+    actx = zmq.asyncio.Context()
+    areq = actx.socket(zmq.REQ)
+    areq.setsockopt(zmq.LINGER, 0)
+    areq.connect(endpoints["plain"])
+    adealer = actx.socket(zmq.DEALER)
+    adealer.setsockopt(zmq.LINGER, 0)
+    adealer.connect(endpoints["raw"])
+
+    small: dict[str, list[float]] = {"wire": [], "plain": [], "plain_async": []}
+    big: dict[str, list[float]] = {"wire": [], "wire_acked": [], "plain": [], "plain_async": []}
+    checksum = float(_frame()[::97, ::89].sum())
+    zero_copy = True
+    clock = time.perf_counter_ns
+
+    # warm up every path
+    for _ in range(50):
+        await cam.ping()
+        req.send(b"ping")
+        req.recv()
+    for _ in range(5):
+        await cam.expose()
+        req.send(b"frame")
+        req.recv(copy=False)
+
+    for _ in range(rounds):
+        for _ in range(n_small // rounds):
+            t0 = clock()
+            await cam.ping()
+            small["wire"].append((clock() - t0) / 1e3)
+            t0 = clock()
+            req.send(b"ping")
+            req.recv()
+            small["plain"].append((clock() - t0) / 1e3)
+            t0 = clock()
+            await areq.send(b"ping")
+            await areq.recv()
+            small["plain_async"].append((clock() - t0) / 1e3)
+        for _ in range(n_frames // rounds):
+            t0 = clock()
+            frame = await cam.expose()
+            pixels = frame.pixels
+            big["wire"].append((clock() - t0) / 1e3)
+            zero_copy &= _is_zero_copy(pixels)
+            assert pixels.shape == SHAPE and pixels.dtype == np.float32
+            t0 = clock()
+            reply = await cam.client.request("expose_yield")
+            acked = cam._frame(reply.id, reply.result, reply.array)
+            big["wire_acked"].append((clock() - t0) / 1e3)
+            zero_copy &= _is_zero_copy(acked.pixels)
+            t0 = clock()
+            req.send(b"frame")
+            msg = req.recv(copy=False)
+            arr = np.frombuffer(msg.buffer, np.float32).reshape(SHAPE)
+            big["plain"].append((clock() - t0) / 1e3)
+            assert float(arr[::97, ::89].sum()) == checksum
+            t0 = clock()
+            await adealer.send_multipart([b"frame"])
+            parts = await adealer.recv_multipart(copy=False)
+            arr = np.frombuffer(parts[-1].buffer, np.float32).reshape(SHAPE)
+            big["plain_async"].append((clock() - t0) / 1e3)
+        assert float(pixels[::97, ::89].sum()) == checksum
+    await cam.close()
+    req.close(0)
+    areq.close(0)
+    adealer.close(0)
+    sctx.term()
+    actx.term()
+
+    nbytes = int(np.prod(SHAPE)) * 4
+    out: dict[str, Any] = {"small": {}, "frame": {"bytes": nbytes}}
+    for k, v in small.items():
+        out["small"][f"{k}_p50_us"] = _pct(v, 50)
+        out["small"][f"{k}_p99_us"] = _pct(v, 99)
+        out["small"][f"{k}_n"] = len(v)
+    out["small"]["ratio_p50_vs_plain"] = out["small"]["wire_p50_us"] / out["small"]["plain_p50_us"]
+    out["small"]["ratio_p50_vs_plain_async"] = (out["small"]["wire_p50_us"]
+                                                / out["small"]["plain_async_p50_us"])
+    for k, v in big.items():
+        p50 = _pct(v, 50)
+        out["frame"][f"{k}_p50_us"] = p50
+        out["frame"][f"{k}_p99_us"] = _pct(v, 99)
+        out["frame"][f"{k}_MB_per_s"] = nbytes / 1e6 / (p50 / 1e6)
+        out["frame"][f"{k}_n"] = len(v)
+    ratio = out["frame"]["wire_p50_us"] / out["frame"]["plain_p50_us"]
+    out["frame"]["ratio_p50_vs_plain"] = ratio
+    out["frame"]["overhead_pct"] = 100.0 * (ratio - 1.0)
+    out["frame"]["acked_overhead_pct"] = 100.0 * (
+        out["frame"]["wire_acked_p50_us"] / out["frame"]["plain_p50_us"] - 1.0)
+    out["frame"]["ratio_p50_vs_plain_async"] = (out["frame"]["wire_p50_us"]
+                                                / out["frame"]["plain_async_p50_us"])
+    out["frame"]["zero_copy_receive"] = zero_copy
+    out["target"] = {"frame_overhead_max_pct": 100 * TARGET_OVERHEAD,
+                     "met": ratio <= 1 + TARGET_OVERHEAD and zero_copy}
+    return out
+
+
+def _is_zero_copy(pixels: np.ndarray) -> bool:
+    """The array views the received zmq.Frame's buffer: no allocation, no copy."""
+    base = pixels
+    while isinstance(base, np.ndarray) and base.base is not None:
+        base = base.base
+    return isinstance(base, memoryview) and isinstance(base.obj, zmq.Frame)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark (or, with --serve, be its server process)."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--n-small", type=int, default=3000)
+    p.add_argument("--n-frames", type=int, default=150)
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--out", default=str(ROOT / "bench" / "results" / "wire.json"))
+    args = p.parse_args(argv)
+    if args.serve:
+        asyncio.run(_serve())
+        return 0
+    server = subprocess.Popen([sys.executable, __file__, "--serve"], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout is not None
+        endpoints = json.loads(server.stdout.readline())
+        results = asyncio.run(_measure(endpoints, args.n_small, args.n_frames, args.rounds))
+    finally:
+        if server.stdin is not None:
+            server.stdin.close()
+        try:
+            server.wait(10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    results = {
+        "benchmark": "wire",
+        "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "transport": "tcp loopback, server in a subprocess",
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "pyzmq": zmq.__version__, "libzmq": zmq.zmq_version()},
+        "command": "python bench/wire.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        **results,
+    }
+    s, f = results["small"], results["frame"]
+    rows = [
+        ("small request round trip", "p50 µs", "p99 µs", ""),
+        ("  qacits wire ping", f"{s['wire_p50_us']:.0f}", f"{s['wire_p99_us']:.0f}",
+         f"x{s['ratio_p50_vs_plain']:.2f} vs plain"),
+        ("  plain REQ/REP (sync)", f"{s['plain_p50_us']:.0f}", f"{s['plain_p99_us']:.0f}", ""),
+        ("  plain REQ/REP (asyncio)", f"{s['plain_async_p50_us']:.0f}",
+         f"{s['plain_async_p99_us']:.0f}", f"x{s['ratio_p50_vs_plain_async']:.2f} vs this"),
+        ("1024x1024 float32 frame", "p50 µs", "MB/s", ""),
+        ("  qacits expose -> Frame (no ack)", f"{f['wire_p50_us']:.0f}",
+         f"{f['wire_MB_per_s']:.0f}", f"{f['overhead_pct']:+.1f} % vs plain"),
+        ("  qacits, handler yields (+ack)", f"{f['wire_acked_p50_us']:.0f}",
+         f"{f['wire_acked_MB_per_s']:.0f}", f"{f['acked_overhead_pct']:+.1f} % vs plain"),
+        ("  plain REQ/REP + frombuffer", f"{f['plain_p50_us']:.0f}", f"{f['plain_MB_per_s']:.0f}",
+         ""),
+        ("  plain asyncio DEALER/ROUTER", f"{f['plain_async_p50_us']:.0f}",
+         f"{f['plain_async_MB_per_s']:.0f}", f"x{f['ratio_p50_vs_plain_async']:.2f} vs this"),
+    ]
+    for name, a, b, c in rows:
+        print(f"{name:<32}{a:>10}{b:>10}  {c}")
+    print(f"zero-copy receive: {f['zero_copy_receive']}; target (≤ +20 % on the frame path): "
+          f"{'met' if results['target']['met'] else 'NOT met'}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
