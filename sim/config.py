@@ -131,11 +131,12 @@ class Sampling(_Strict):
     """Optics sampling (the fields of sim.optics.OpticsSampling)."""
 
     pupil_px: int = Field(256, ge=32, le=2048)
-    pupil_supersample: int = Field(4, ge=1, le=16)
-    vortex_q: int = Field(4, ge=1, le=64)
+    pupil_supersample: int = Field(8, ge=1, le=16)
+    vortex_q: int = Field(8, ge=1, le=1024)
     vortex_scaling_factor: int = Field(4, ge=1, le=64)
     vortex_window_size: int = Field(32, ge=4, le=512)
-    patch_px: int = Field(256, ge=32, le=1024)
+    patch_px: int = Field(160, ge=32, le=1024)
+    single_precision: bool = False
 
 
 class Profile(_Strict):
