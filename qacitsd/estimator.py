@@ -520,7 +520,8 @@ class TipTiltEstimate:
     outer_in_range: bool
     bad_fraction: float
     tt_combined: tuple[float, float] = (math.nan, math.nan)  # both regions, sensitivity-weighted
-    inner_valid: bool = False         # finite, in range, region not flagged
+    inner_valid: bool = False         # finite, in range, on a root, region not flagged
+    inner_on_branch: bool = False     # an exact root of the cubic near the outer estimate
     outer_valid: bool = False
     source: str = "outer"             # which estimate `tt` is: outer | inner | combined
     reason: str = ""                  # why the estimate is not valid (empty when valid)
@@ -583,6 +584,7 @@ def estimate_tiptilt(
     model: QacitsModel,
     *,
     combine: Literal["outer", "combined"] = "outer",
+    branch_sigma_lod: float = 0.05,
 ) -> TipTiltEstimate:
     """Invert the model: outer linear (or 2×2 response), inner cubic on the consistent branch.
 
@@ -590,6 +592,8 @@ def estimate_tiptilt(
     Inner: amplitude and direction from the (ΔI_x, ΔI_y) pair — the cubic is solved for the
     signed amplitude t along the ΔI direction u, and of its real roots (T = t·u) the one
     nearest the outer estimate is kept (the smallest |t| when the outer one is unusable).
+    When the measured ΔI exceeds the cubic's peak on that branch, the peak itself is taken
+    (inner_on_branch False, inner not valid) rather than a far root of the opposite sign.
     `tt`: with combine="outer" (the Keck loop) the outer estimate inside its linear range, the
     inner one beyond it when valid; with combine="combined", the mean of both weighted by
     their squared local slopes where both are valid.  `tt_combined` always carries the latter.
@@ -627,21 +631,34 @@ def estimate_tiptilt(
         elif outer_valid and amp_out > 0:
             u = (t_out[0] / amp_out, t_out[1] / amp_out)
         roots = _invert_inner(model.inner, amp_di)
+    t_in, slope_in, on_branch = nan2, 0.0, False
     if roots:
-        cands = [(r * u[0], r * u[1]) for r in roots]
+        # Candidates: the exact roots, and the cubic's turning points (where it peaks: the
+        # measured ΔI may exceed that peak through noise or model error, and then no root lies
+        # on the branch the outer estimate points to).  Cost: squared distance to the outer
+        # estimate in units of branch_sigma_lod, plus the ΔI misfit in units of the ΔI that
+        # offset would make in the linear regime (|c|·branch_sigma_lod).
+        turning = _real_cubic_roots(0.0, 3 * model.inner.a, 2 * model.inner.b, model.inner.c)
+        params = [(r, True) for r in roots] + [(t + model.inner.x0, False) for t in turning]
         if outer_valid:
-            k = min(range(len(cands)),
-                    key=lambda i: math.hypot(cands[i][0] - t_out[0], cands[i][1] - t_out[1]))
+            sig_t = branch_sigma_lod
+            sig_d = max(abs(model.inner.c), 1e-6) * sig_t
+
+            def cost(item: tuple[float, bool]) -> float:
+                t, _ = item
+                miss = float(model.inner.di(t)) - amp_di
+                dist = math.hypot(t * u[0] - t_out[0], t * u[1] - t_out[1])
+                return (dist / sig_t) ** 2 + (miss / sig_d) ** 2
+
+            best, on_branch = min(params, key=cost)
         else:
-            k = min(range(len(roots)), key=lambda i: abs(roots[i]))
-        t_in = cands[k]
-        slope_in = abs(_inner_slope(model.inner, roots[k]))
-    else:
-        t_in, slope_in = nan2, 0.0
+            best, on_branch = min(((r, True) for r in roots), key=lambda it: abs(it[0]))
+        t_in = (best * u[0], best * u[1])
+        slope_in = abs(_inner_slope(model.inner, best))
     amp_in = math.hypot(*t_in)
     inner_finite = math.isfinite(amp_in)
     inner_in_range = inner_finite and amp_in <= model.inner_range_lod
-    inner_valid = inner_finite and inner_ok_px and inner_in_range
+    inner_valid = inner_finite and inner_ok_px and inner_in_range and on_branch
 
     # Both regions, weighted by the square of their local sensitivity dΔI/dT.
     w_out = slope_out**2 if outer_valid and outer_in_range else 0.0
@@ -686,6 +703,7 @@ def estimate_tiptilt(
         bad_fraction=float(bad_fraction),
         tt_combined=(float(t_comb[0]), float(t_comb[1])),
         inner_valid=bool(inner_valid),
+        inner_on_branch=bool(on_branch),
         outer_valid=bool(outer_valid),
         source=source,
         reason="; ".join(reasons),

@@ -342,3 +342,24 @@ def test_inversion_through_a_rotated_flipped_response() -> None:
                                  bad_fraction_inner=0.0, bad_fraction_outer=0.0, n_bad=0)
     est = estimate_tiptilt(di, model)
     np.testing.assert_allclose(est.tt_outer, tt, atol=1e-12)
+
+
+def test_inner_beyond_the_cubic_peak_takes_the_peak_not_a_far_root() -> None:
+    # Star at −0.2 λ/D along y; the measured inner ΔI (+0.0231) exceeds the model's peak on
+    # that branch (0.0213 at |T| = 0.219): the only real root is +0.44, of the wrong sign.
+    model = paper_ideal_model()
+    di = DifferentialIntensities(inner=(0.0, 0.0231), outer=(0.0, -0.104 * 0.2),
+                                 bad_fraction_inner=0.0, bad_fraction_outer=0.0, n_bad=0)
+    est = estimate_tiptilt(di, model)
+    peak = math.sqrt(0.146 / (3 * 1.013))
+    np.testing.assert_allclose(est.tt_inner, (0.0, -peak), atol=1e-9)
+    assert not est.inner_on_branch and not est.inner_valid
+    np.testing.assert_allclose(est.tt, (0.0, -0.2), atol=1e-12)
+    assert est.valid
+    # Just below the peak, the nearer exact root wins again.
+    di2 = DifferentialIntensities(inner=(0.0, float(model.inner.di(-0.19))),
+                                  outer=(0.0, -0.104 * 0.2), bad_fraction_inner=0.0,
+                                  bad_fraction_outer=0.0, n_bad=0)
+    est2 = estimate_tiptilt(di2, model)
+    assert est2.inner_on_branch
+    np.testing.assert_allclose(est2.tt_inner, (0.0, -0.19), atol=1e-9)
