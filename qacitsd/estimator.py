@@ -430,10 +430,16 @@ def differential_intensities(
 
     Exact pixel-area weights (cached per shape, centre, radii and λ/D); the image is cropped
     to the regions' box before the sky (scalar or same-shape frame) is subtracted and bad
-    pixels (NaN, inf, mask True, outside the frame) are handled: each one is dropped together
-    with the area at its mirror position across the split line, so both halves lose the same
-    area.  The estimate is flagged when a region loses more than max_bad_fraction of its area.
+    pixels (NaN, inf, mask True or masked-array mask, outside the frame) are handled: each
+    one is dropped together with the area at its mirror position across the split line, so
+    both halves lose the same area.  The estimate is flagged when a region loses more than
+    max_bad_fraction of its area.
     """
+    if np.ma.isMaskedArray(image):
+        # A numpy masked array's mask joins the explicit one.
+        own = np.ma.getmaskarray(image)
+        mask = own if mask is None else (own | np.asarray(mask, dtype=np.bool_))
+        image = np.ma.getdata(image)
     arr = _check_image(image)
     shape = (int(arr.shape[0]), int(arr.shape[1]))
     cx, cy = _check_point(center, shape, "center")

@@ -209,6 +209,8 @@ def test_mask_drops_pixels_like_nan() -> None:
     a = differential_intensities(image, center, LOD, 1.0, mask=mask)
     b = differential_intensities(with_nan, center, LOD, 1.0)
     assert a == b and a.n_bad == 6 and 0 < a.bad_fraction_inner < 0.05
+    c = differential_intensities(np.ma.MaskedArray(image, mask=mask), center, LOD, 1.0)
+    assert c == a
 
 
 # ---------------------------------------------------------------- psf_flux
