@@ -247,7 +247,12 @@ def _mask_crop(
     m = np.asarray(mask)
     if m.shape != shape:
         raise ValueError(f"mask shape {m.shape} differs from the image shape {shape}")
-    return _crop(m.astype(np.bool_, copy=False), box, fill=True)
+    # Crop first, then cast: a non-bool full-frame mask is never converted as a whole.
+    x0, y0, x1, y1 = box
+    ny, nx = shape
+    if x0 >= 0 and y0 >= 0 and x1 <= nx and y1 <= ny:
+        return m[y0:y1, x0:x1].astype(np.bool_, copy=False)
+    return _crop(m != 0, box, fill=True)
 
 
 # --------------------------------------------------------------------------------------------
