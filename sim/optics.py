@@ -203,13 +203,24 @@ class _BatchedVortex:
         """Lyot-plane fields (m, rows, cols) behind each handedness, before the Lyot stop."""
         e = pupil.astype(self.dtype, copy=False)
         m = e.shape[0]
-        padded = np.zeros((m, *self.pad_shape), dtype=self.dtype)
-        padded[(slice(None), *self.cut)] = e
-        spec = sp_fft.fft2(padded, axes=(-2, -1), overwrite_x=True)
+        cut_y, cut_x = self.cut
+        ny, nx = self.pad_shape
+        # Pruned 2-D FFT of the zero-padded pupil: the rows outside the pupil are zero, so
+        # transform along x on the pupil rows only, then along y.
+        half = np.zeros((m, e.shape[1], nx), dtype=self.dtype)
+        half[:, :, cut_x] = e
+        half = sp_fft.fft(half, axis=-1, overwrite_x=True)
+        padded = np.zeros((m, ny, nx), dtype=self.dtype)
+        padded[:, cut_y, :] = half
+        spec = sp_fft.fft(padded, axis=-2, overwrite_x=True)
+        row_idx = np.arange(ny)[cut_y][rows]
+        col_idx = np.arange(nx)[cut_x][cols]
         out = []
         for tf in self.tf0:
-            full = sp_fft.ifft2(spec * tf, axes=(-2, -1), overwrite_x=True)
-            out.append(full[(slice(None), *self.cut)][:, rows, cols])
+            # Inverse: along y for every column, then along x only on the rows we keep.
+            back = sp_fft.ifft(spec * tf, axis=-2, overwrite_x=True)[:, row_idx, :]
+            back = sp_fft.ifft(back, axis=-1, overwrite_x=True)
+            out.append(back[:, :, col_idx])
         for m1, m2, m1h, m2h, masks in self.levels:
             focal = m1[None] @ e @ m2[None]
             left = m1h[rows]
@@ -243,6 +254,7 @@ class KeckVortexOptics:
         self._tilt_x = 2 * np.pi * xs / self.lyot_diameter_m
         self._tilt_y = 2 * np.pi * ys / self.lyot_diameter_m
         self._aperture_2d = np.asarray(self.aperture, dtype=float).reshape(shaped)
+        self._aperture_f32 = self._aperture_2d.astype(np.float32)
         charges = {"scalar+2": (2,), "scalar-2": (-2,), "vector": (2, -2)}[cfg.vortex]
         self._vortices = [
             hp.VortexCoronagraph(self.pupil_grid, c, q=s.vortex_q,
@@ -359,7 +371,15 @@ class KeckVortexOptics:
                  + tt_lod[:, 1, None, None] * self._tilt_y[None])
         if phase_screens is not None:
             phase = phase + phase_screens
-        return self._aperture_2d[None] * np.exp(1j * phase)
+        single = self.config.sampling.single_precision
+        if single:
+            phase = phase.astype(np.float32)
+        # cos + i·sin into a preallocated array is several times faster than complex exp.
+        field = np.empty(phase.shape, dtype=np.complex64 if single else np.complex128)
+        field.real = np.cos(phase)
+        field.imag = np.sin(phase)
+        field *= (self._aperture_f32 if single else self._aperture_2d)[None]
+        return field
 
     def intensities(self, tt_lod: np.ndarray, *, center_px: tuple[float, float] | None = None,
                     phase_screens: np.ndarray | None = None, coronagraph: bool = True,

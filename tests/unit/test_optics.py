@@ -237,3 +237,8 @@ def test_batched_vortex_matches_hcipy_forward(single: bool) -> None:
     tol = 1e-6 if single else 1e-12
     for a, b in zip(mine, ref, strict=True):
         assert np.max(np.abs(a - b)) < tol * np.max(np.abs(b))
+    # Only the Lyot stop's box is produced in normal use: the cropped transform agrees too.
+    rows, cols = slice(10, 80), slice(5, 90)
+    cropped = optics._batched.forward(pupil, rows, cols)
+    for a, b in zip(cropped, ref, strict=True):
+        assert np.max(np.abs(a - b[:, rows, cols])) < tol * np.max(np.abs(b))
