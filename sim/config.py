@@ -168,6 +168,7 @@ class SimConfig(_Strict):
     default_profile: str = "full"
     default_scenario: str = "keck-oct2015"
     scenarios_dir: str = "config/scenarios"
+    blas_threads: int | None = Field(1, ge=1, le=64)
     endpoints: Endpoints = Endpoints()
     limits: Limits = Limits()
     instrument: Instrument = Instrument()

@@ -47,6 +47,34 @@ class Exposure:
 # ----------------------------------------------------------------------------- adapters
 
 
+def limit_blas_threads(n_threads: int) -> bool:
+    """Cap numpy's bundled OpenBLAS at n_threads (process-wide); False if it cannot be found.
+
+    The simulator's matrix products are small (a few hundred square): a second BLAS thread
+    gains little, and on a busy 2-core machine OpenBLAS's spin-waiting makes a frame ≈ 5×
+    slower (measured: 0.10 s vs 0.49 s per optimisation frame under load).
+    """
+    import ctypes
+    import glob
+    import os
+
+    libdir = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")
+    names = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+             "openblas_set_num_threads64_", "openblas_set_num_threads")
+    for path in sorted(glob.glob(os.path.join(libdir, "lib*openblas*.so*"))):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in names:
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn(ctypes.c_int(int(n_threads)))
+                return True
+    return False
+
+
+
 def hour_angle_h(epoch: dt.datetime, ra_deg: float,
                  longitude_deg: float = KECK_LONGITUDE_DEG) -> float:
     """Hour angle (h, in [-12, 12)) of a target at a UTC epoch, from mean sidereal time.
@@ -106,6 +134,8 @@ class World:
         # A scenario's fixed count overrides the profile's (possibly integration-scaled) one.
         self.n_realisations = int(d.ao_realisations or self.profile.ao_realisations)
         self._log = get_logger("sim.world", scenario=scenario.name, profile=self.profile_name)
+        if sim_config.blas_threads is not None and not limit_blas_threads(sim_config.blas_threads):
+            self._log.warning("blas_threads_not_set", wanted=sim_config.blas_threads)
         # One independent 32-bit seed per random component, all derived from the scenario seed.
         s_drift, s_jit, s_ao, s_det = (
             int(c.generate_state(1)[0]) for c in np.random.SeedSequence(scenario.seed).spawn(4)
