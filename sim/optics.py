@@ -182,11 +182,14 @@ class _BatchedVortex:
         p0 = vortices[0].props[0]
         self.cut = tuple(p0.cutout)
         self.pad_shape = tuple(int(v) for v in p0.internal_grid.shape)
-        self.tf0 = [np.fft.ifftshift(np.asarray(vc.focal_masks[0]).reshape(self.pad_shape))
-                    .astype(dtype) for vc in vortices]
+        self.tf0: list[np.ndarray] = [
+            np.fft.ifftshift(np.asarray(vc.focal_masks[0]).reshape(self.pad_shape)).astype(dtype)
+            for vc in vortices
+        ]
         x, y = (np.asarray(c, dtype=float) for c in pupil_grid.separated_coords)
         w_in = float(np.mean(pupil_grid.weights))
-        self.levels = []
+        self.levels: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                list[np.ndarray]]] = []
         for i in range(1, len(vortices[0].props)):
             fg = vortices[0].props[i]._output_grid
             fx, fy = (np.asarray(c, dtype=float) for c in fg.separated_coords)
@@ -201,16 +204,16 @@ class _BatchedVortex:
 
     def forward(self, pupil: np.ndarray, rows: slice, cols: slice) -> list[np.ndarray]:
         """Lyot-plane fields (m, rows, cols) behind each handedness, before the Lyot stop."""
-        e = pupil.astype(self.dtype, copy=False)
+        e: np.ndarray = pupil.astype(self.dtype, copy=False)
         m = e.shape[0]
         cut_y, cut_x = self.cut
         ny, nx = self.pad_shape
         # Pruned 2-D FFT of the zero-padded pupil: the rows outside the pupil are zero, so
         # transform along x on the pupil rows only, then along y.
-        half = np.zeros((m, e.shape[1], nx), dtype=self.dtype)
+        half: np.ndarray = np.zeros((m, e.shape[1], nx), dtype=self.dtype)
         half[:, :, cut_x] = e
         half = sp_fft.fft(half, axis=-1, overwrite_x=True)
-        padded = np.zeros((m, ny, nx), dtype=self.dtype)
+        padded: np.ndarray = np.zeros((m, ny, nx), dtype=self.dtype)
         padded[:, cut_y, :] = half
         spec = sp_fft.fft(padded, axis=-2, overwrite_x=True)
         row_idx = np.arange(ny)[cut_y][rows]
