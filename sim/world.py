@@ -356,9 +356,22 @@ class World:
         self._log.info("scenario_change", t_s=t_s, change=change)
         return self.truth(t_s)
 
+    def _mjd(self, t_s: float) -> float:
+        mjd0 = dt.datetime(1858, 11, 17, tzinfo=dt.UTC)
+        return (self.epoch - mjd0).total_seconds() / 86400.0 + float(t_s) / 86400.0
+
     def _date_obs(self, t_s: float) -> str:
         when = self.epoch + dt.timedelta(seconds=float(t_s))
         return when.strftime("%Y-%m-%dT%H:%M:%S.") + f"{when.microsecond // 1000:03d}"
+
+    def prepare(self) -> None:
+        """Build the optics, detector, far halo and AO model now (the first frame costs ≈ 3 s).
+
+        A server can call this before it reports ready, so no request waits for the caches.
+        """
+        _ = self.optics, self.detector
+        self._far_halo()
+        self._sky(self.settings)
 
     # ------------------------------------------------------------------ rendering
     @property
@@ -553,6 +566,7 @@ class World:
             "RA": sc.target.ra_deg,
             "DEC": sc.target.dec_deg,
             "DATE-OBS": self._date_obs(t_start_s),
+            "MJD-OBS": self._mjd(t_start_s),
             "ITIME": s.itime_s,
             "COADDS": s.coadds,
             "EXPTIME": s.itime_s * s.coadds,

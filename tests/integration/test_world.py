@@ -63,6 +63,7 @@ def test_durations_follow_the_overhead_model(cfg) -> None:
     assert ex.start_s == 1234.5 and ex.duration_s == pytest.approx(w.exposure_duration_s(opt))
     when = dt.datetime.fromisoformat(ex.header["DATE-OBS"]).replace(tzinfo=dt.UTC)
     assert (when - w.epoch).total_seconds() == pytest.approx(1234.5, abs=1e-3)
+    assert ex.header["MJD-OBS"] == pytest.approx(57320.28472 + 1234.5 / 86400, abs=1e-5)
 
 
 @pytest.mark.parametrize(
