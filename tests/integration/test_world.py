@@ -166,5 +166,8 @@ def test_drift_rate_and_scenario_changes(cfg) -> None:
     out = w.apply_scenario_change(1300.0, {"lyot_step": [0.01, 0.0]})
     assert out["lyot_shift"] == pytest.approx([0.018, -0.0075])
     assert w.truth(1299.0)["lyot_shift"] == pytest.approx([0.008, -0.0075])
+    ex = w.expose(1300.0)
+    assert (ex.header["SIMLYOTX"], ex.header["SIMLYOTY"]) == pytest.approx((0.018, -0.0075))
+    assert w.optics.lyot_shift == pytest.approx((0.018, -0.0075))
     with pytest.raises(ValueError, match="unknown key"):
         w.apply_scenario_change(1300.0, {"lyot": 1})
