@@ -36,4 +36,4 @@ def get_logger(name: str, **bound: Any) -> structlog.typing.FilteringBoundLogger
     """A logger with `name` and any context (sequence, frame, request ids) bound."""
     if not _configured:
         configure_logging()
-    return structlog.get_logger(name).bind(logger=name, **bound)  # type: ignore[no-any-return]
+    return structlog.get_logger(name).bind(logger=name, **bound)

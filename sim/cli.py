@@ -11,6 +11,7 @@ commands:
   serve         run the simulated camera and telescope servers around one World
   characterize  reproduce the paper's model curves, Table 2 and the Lyot-shift bias
   demo          simulate frames and estimate them (what `make demo` runs)
+  crb           photon-noise (Cramér–Rao) bound on tip-tilt for a star and exposure
 
 `qacits-sim COMMAND --help` describes each command.
 """
@@ -34,10 +35,17 @@ def _demo(argv: list[str]) -> int:
     return demo_main(argv)
 
 
+def _crb(argv: list[str]) -> int:
+    from sim.crb import main as crb_main
+
+    return crb_main(argv)
+
+
 COMMANDS: dict[str, Callable[[list[str]], int]] = {
     "serve": _serve,
     "characterize": _characterize,
     "demo": _demo,
+    "crb": _crb,
 }
 
 
