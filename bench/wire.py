@@ -227,9 +227,58 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
     out["frame"]["ratio_p50_vs_plain_async"] = (out["frame"]["wire_p50_us"]
                                                 / out["frame"]["plain_async_p50_us"])
     out["frame"]["zero_copy_receive"] = zero_copy
+    out["inproc"] = await _inproc_cpu(max(n_frames, 50) * 2)
     out["target"] = {"frame_overhead_max_pct": 100 * TARGET_OVERHEAD,
                      "met": ratio <= 1 + TARGET_OVERHEAD and zero_copy}
     return out
+
+
+async def _inproc_cpu(n: int) -> dict[str, float]:
+    """CPU µs per frame request with both ends in this process over inproc:// (no network,
+    no scheduler noise from other processes): the protocol layer's own cost."""
+    ctx = zmq.asyncio.Context()
+    frame, meta = _frame(), _meta()
+
+    async def expose(req: ServerRequest) -> Result:
+        return Result(meta, frame)
+
+    server = RequestServer.bind(ctx, "inproc://bench-wire", {"expose": Command(expose)},
+                                name="bench")
+    serving = asyncio.create_task(server.serve())
+    cam = ZmqCamera("inproc://bench-wire", context=ctx)
+    raw = ctx.socket(zmq.ROUTER)
+    raw.bind("inproc://bench-raw")
+
+    async def raw_loop() -> None:
+        while True:
+            msg = await raw.recv_multipart(copy=False)
+            await raw.send_multipart([msg[0], b"QACITS/1", b"{}", frame], copy=False)
+
+    raw_task = asyncio.create_task(raw_loop())
+    dealer = ctx.socket(zmq.DEALER)
+    dealer.connect("inproc://bench-raw")
+    wire_cpu, raw_cpu = [], []
+    for _ in range(5):
+        c0 = time.process_time()
+        for _ in range(n // 5):
+            await cam.expose()
+        wire_cpu.append((time.process_time() - c0) / (n // 5) * 1e6)
+        c0 = time.process_time()
+        for _ in range(n // 5):
+            await dealer.send_multipart([b"frame"])
+            parts = await dealer.recv_multipart(copy=False)
+            np.frombuffer(parts[-1].buffer, np.float32).reshape(SHAPE)
+        raw_cpu.append((time.process_time() - c0) / (n // 5) * 1e6)
+    serving.cancel()
+    raw_task.cancel()
+    await asyncio.gather(serving, raw_task, return_exceptions=True)
+    await cam.close()
+    await server.close()
+    raw.close(0)
+    dealer.close(0)
+    ctx.term()
+    return {"wire_cpu_us_per_frame": float(np.median(wire_cpu)),
+            "plain_async_cpu_us_per_frame": float(np.median(raw_cpu))}
 
 
 def _is_zero_copy(pixels: np.ndarray) -> bool:
@@ -294,6 +343,10 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for name, a, b, c in rows:
         print(f"{name:<32}{a:>10}{b:>10}  {c}")
+    ip = results["inproc"]
+    print(f"protocol CPU per frame request, both ends in-process (inproc://): "
+          f"{ip['wire_cpu_us_per_frame']:.0f} µs vs {ip['plain_async_cpu_us_per_frame']:.0f} µs "
+          "plain asyncio")
     print(f"zero-copy receive: {f['zero_copy_receive']}; target (≤ +20 % on the frame path): "
           f"{'met' if results['target']['met'] else 'NOT met'}")
     out = Path(args.out)
