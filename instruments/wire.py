@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import uuid
 from collections import Counter, OrderedDict
 from collections.abc import Awaitable, Callable, Mapping, Sequence
@@ -100,7 +101,7 @@ class ArraySpec(BaseModel):
     @property
     def nbytes(self) -> int:
         """Length the payload frame must have."""
-        return int(np.prod(self.shape, dtype=np.int64)) * np.dtype(self.dtype).itemsize
+        return math.prod(self.shape) * np.dtype(self.dtype).itemsize
 
 
 class ErrorInfo(BaseModel):
@@ -223,7 +224,10 @@ def parse_tag(frame: bytes | memoryview) -> int:
 def array_spec(array: np.ndarray) -> tuple[ArraySpec, np.ndarray]:
     """Describe `array` for the wire; returns the spec and the C-contiguous array to send."""
     arr = np.ascontiguousarray(array)
-    return ArraySpec(dtype=arr.dtype.str, shape=arr.shape), arr
+    if arr.dtype.kind not in _ALLOWED_KINDS or arr.dtype.fields is not None:
+        raise ValueError(f"dtype {arr.dtype} cannot go on the wire")
+    # trusted outbound: skip re-validation (inbound headers are always validated)
+    return ArraySpec.model_construct(dtype=arr.dtype.str, shape=tuple(arr.shape)), arr
 
 
 def _buffer(frame: zmq.Frame | bytes | memoryview) -> memoryview:
@@ -248,7 +252,7 @@ def encode(header: BaseModel, array: np.ndarray | None = None) -> list[Part]:
     if array is None:
         return [_TAG, header.model_dump_json(exclude_none=True).encode()]
     spec, arr = array_spec(array)
-    header = header.model_copy(update={"array": spec})
+    header.array = spec   # type: ignore[attr-defined]  (every header kind has `array`)
     return [_TAG, header.model_dump_json(exclude_none=True).encode(), arr]
 
 
@@ -575,7 +579,7 @@ class RequestServer:
         # The ack goes out in this same loop pass, right after the handler's first step: if
         # the handler finished without suspending, its final reply is already on the wire and
         # serves as the ack (one message saved); otherwise the ack precedes the reply.
-        ack = encode(AckHeader(id=req.id, command=req.command, eta_s=eta))
+        ack = encode(AckHeader.model_construct(id=req.id, command=req.command, eta_s=eta))
         asyncio.get_running_loop().call_soon(self._ack_unless_done, entry, envelope, ack)
 
     def _ack_unless_done(self, entry: _Entry, envelope: list[bytes], ack: list[Part]) -> None:
@@ -596,9 +600,10 @@ class RequestServer:
         try:
             value = await command.handler(req)
             if isinstance(value, Result):
-                frames = encode(ReplyHeader(id=req.id, ok=True, result=value.value), value.array)
+                frames = encode(ReplyHeader.model_construct(id=req.id, ok=True, result=value.value),
+                                value.array)
             else:
-                frames = encode(ReplyHeader(id=req.id, ok=True, result=value))
+                frames = encode(ReplyHeader.model_construct(id=req.id, ok=True, result=value))
         except asyncio.CancelledError:
             if inline:   # the serve loop itself is being cancelled
                 raise
