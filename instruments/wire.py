@@ -675,6 +675,7 @@ class _Pending:
     reply: asyncio.Future[tuple[ReplyHeader, np.ndarray | None]]
     deadline: float               # loop time; an ack pushes it to ack + eta + timeout
     timeout_s: float
+    frames: list[Part]
     acked_ever: bool = False
 
 
@@ -740,8 +741,7 @@ class RequestClient:
                 pending.acked_ever = True
                 pending.reply.set_result((header, array))
 
-    def rebuild(self) -> None:
-        """Drop the socket (and anything queued in it); the next call connects afresh."""
+    def _drop_socket(self) -> None:
         if self._reader is not None:
             self._reader.cancel()
             self._reader = None
@@ -750,9 +750,24 @@ class RequestClient:
             self._socket = None
             self.rebuilds += 1
 
+    def rebuild(self, *, keep_id: str | None = None) -> None:
+        """Drop the socket (and anything queued in it) and connect afresh.
+
+        Other calls still in flight on this client (e.g. an `expose` while a `status` timed
+        out) are re-sent on the new socket under their own ids: the server's request memory
+        answers them, so their work is neither lost nor repeated.  `keep_id` (the caller's
+        own request) is left to the caller's retry policy.
+        """
+        self._drop_socket()
+        others = [p for rid, p in self._pending.items() if rid != keep_id and not p.reply.done()]
+        if others:
+            sock = self._ensure()
+            for p in others:
+                sock.send_multipart(p.frames, copy=False)
+
     def close(self) -> None:
-        """Close the socket; pending calls time out."""
-        self.rebuild()
+        """Close the socket; calls still in flight time out."""
+        self._drop_socket()
 
     async def request(
         self,
@@ -779,7 +794,7 @@ class RequestClient:
         try:
             for attempt in range(1, attempts + 1):
                 pending = _Pending(reply=loop.create_future(), deadline=loop.time() + timeout,
-                                   timeout_s=timeout)
+                                   timeout_s=timeout, frames=frames)
                 self._pending[rid] = pending
                 sock = self._ensure()
                 sent = sock.send_multipart(frames, copy=False)
@@ -805,7 +820,7 @@ class RequestClient:
                               header.error.message)
                 self.log.warning("request_timeout", request_id=rid, command=command,
                                  attempt=attempt, attempts=attempts, acked=pending.acked_ever)
-                self.rebuild()   # lazy pirate: a stuck socket never wedges the caller
+                self.rebuild(keep_id=rid)   # lazy pirate: a stuck socket never wedges us
             raise InstrumentTimeout(self.name, self.endpoint, command, timeout,
                                     attempts=attempts, acked=acked)
         finally:

@@ -370,3 +370,19 @@ async def test_acked_but_slow_reports_acked(harness: Harness, ctx: zmq.asyncio.C
     assert harness.server.runs["slow"] == 1   # the re-send joined the running request
     harness.release.set()
     client.close()
+
+
+async def test_rebuild_keeps_other_calls_in_flight(harness: Harness,
+                                                   ctx: zmq.asyncio.Context) -> None:
+    client = RequestClient(harness.endpoint, name="cli", context=ctx, timeout_s=5)
+    slow = asyncio.create_task(client.request("slow"))
+    while not harness.server.in_progress("slow"):
+        await asyncio.sleep(0.001)
+    harness.server.drop_replies["echo"] = 1
+    with pytest.raises(InstrumentTimeout):
+        await client.request("echo", timeout_s=0.1, retries=0)   # rebuilds the socket
+    assert client.rebuilds == 1
+    harness.release.set()
+    reply = await asyncio.wait_for(slow, 5)      # re-sent on the new socket, same id
+    assert reply.result == {"done": True} and harness.server.runs["slow"] == 1
+    client.close()
