@@ -252,7 +252,7 @@ def encode(header: BaseModel, array: np.ndarray | None = None) -> list[Part]:
     if array is None:
         return [_TAG, header.model_dump_json(exclude_none=True).encode()]
     spec, arr = array_spec(array)
-    header.array = spec   # type: ignore[attr-defined]  (every header kind has `array`)
+    header.array = spec  # type: ignore[attr-defined]  # every header kind has `array`
     return [_TAG, header.model_dump_json(exclude_none=True).encode(), arr]
 
 
@@ -585,7 +585,8 @@ class RequestServer:
     def _ack_unless_done(self, entry: _Entry, envelope: list[bytes], ack: list[Part]) -> None:
         if entry.reply is not None:
             return
-        sent = self.socket.send_multipart([*envelope, *ack], copy=False)
+        # zmq.asyncio returns a Future (typed as Awaitable)
+        sent = asyncio.ensure_future(self.socket.send_multipart([*envelope, *ack], copy=False))
         sent.add_done_callback(self._log_send_failure)
 
     def _log_send_failure(self, fut: asyncio.Future[Any]) -> None:
@@ -797,7 +798,7 @@ class RequestClient:
                                    timeout_s=timeout, frames=frames)
                 self._pending[rid] = pending
                 sock = self._ensure()
-                sent = sock.send_multipart(frames, copy=False)
+                sent = asyncio.ensure_future(sock.send_multipart(frames, copy=False))
                 got = None
                 try:
                     if not sent.done():   # only at the high-water mark: bound the wait
