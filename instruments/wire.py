@@ -50,7 +50,7 @@ DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 DEFAULT_MAX_HEADER_BYTES = 1024 * 1024
 DEFAULT_HWM = 100
 DEFAULT_REQUEST_MEMORY = 1024
-DEFAULT_MEMORY_BYTES = 256 * 1024 * 1024
+DEFAULT_MEMORY_BYTES = 64 * 1024 * 1024   # 16 full frames
 
 # error codes of final replies (docs/protocol.md lists them)
 BAD_MESSAGE = "bad_message"
@@ -571,10 +571,12 @@ class RequestServer:
             with contextlib.suppress(Exception):
                 eta = command.eta_s(sreq)
         entry = _Entry(command=req.command, waiters=[envelope])
-        self._memory[req.id] = entry
         if command.immediate:
-            await self._run(entry, command, sreq, inline=True)   # quick: no task, no ack
+            # quick and idempotent: run inline, no task, no ack, and not remembered (the
+            # memory's budget is kept for work that must not run twice)
+            await self._run(entry, command, sreq, inline=True)
             return
+        self._memory[req.id] = entry
         entry.task = asyncio.create_task(self._run(entry, command, sreq))
         # The ack goes out in this same loop pass, right after the handler's first step: if
         # the handler finished without suspending, its final reply is already on the wire and
@@ -626,8 +628,9 @@ class RequestServer:
             log.exception("request_crashed", **ids)
         entry.reply = frames
         entry.task = None
-        entry.nbytes = sum(_nbytes(f) for f in frames)
-        self._stored_bytes += entry.nbytes
+        if self._memory.get(req.id) is entry:
+            entry.nbytes = sum(_nbytes(f) for f in frames)
+            self._stored_bytes += entry.nbytes
         waiters, entry.waiters = entry.waiters, []
         if self.drop_replies[req.command] > 0:
             self.drop_replies[req.command] -= 1

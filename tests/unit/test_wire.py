@@ -386,3 +386,15 @@ async def test_rebuild_keeps_other_calls_in_flight(harness: Harness,
     reply = await asyncio.wait_for(slow, 5)      # re-sent on the new socket, same id
     assert reply.result == {"done": True} and harness.server.runs["slow"] == 1
     client.close()
+
+
+async def test_memory_byte_budget_bounds_stored_payloads(ctx: zmq.asyncio.Context) -> None:
+    h = Harness(ctx, f"inproc://wire-{uuid.uuid4()}", memory_bytes=10_000)
+    client = RequestClient(h.endpoint, name="cli", context=ctx, timeout_s=2)
+    for _ in range(5):
+        await client.request("echo", array=np.zeros(1000, np.float32))   # 4 kB stored each
+    assert h.server._stored_bytes <= 10_000 and len(h.server._memory) == 2
+    await client.request("ping")                  # immediate: answered, not remembered
+    assert len(h.server._memory) == 2
+    client.close()
+    await h.close()
