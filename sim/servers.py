@@ -330,7 +330,9 @@ class Observatory:
             scenario = load_scenario(a.load)
             for rid in self.servers["camera"].in_progress("expose"):
                 self.servers["camera"].cancel(rid)
-            self.world = World(self.sim_config, scenario, profile=self.profile)
+            world = World(self.sim_config, scenario, profile=self.profile)
+            await _in_daemon_thread(self._render_lock, _prepare, world)
+            self.world = world
             self.clock.reset(epoch_utc=scenario.epoch_utc)
             log.info("scenario_loaded", request_id=req.id, scenario=scenario.name)
         if a.change is not None:
@@ -353,6 +355,13 @@ class Observatory:
         a = _parse(WaitArgs, req)
         await self.clock.advance(a.dt_s)
         return self._now()
+
+
+def _prepare(world: Any) -> None:
+    """Build the World's caches (optics, halo, sky) before any request needs them."""
+    prepare = getattr(world, "prepare", None)
+    if prepare is not None:
+        prepare()
 
 
 def _fits_safe(header: dict[str, Any]) -> dict[str, Any]:
@@ -390,6 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
 async def serve(args: argparse.Namespace, sim_config: Any, scenario: Any) -> int:
     """Bind the three servers, print the ready line, serve until SIGTERM/SIGINT."""
     obs = Observatory(sim_config, scenario, profile=args.profile, time_scale=args.time_scale)
+    _prepare(obs.world)   # "ready" means ready to expose at once
     limits = sim_config.limits
     endpoints = {
         "camera": args.camera_endpoint or sim_config.endpoints.camera,
