@@ -12,6 +12,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from sim.detector import DetectorConfig
+
 __all__ = [
     "Aberrations",
     "ConfigError",
@@ -104,26 +106,31 @@ class Instrument(_Strict):
     halo_extent_px: int = Field(2048, ge=256, le=8192)
 
 
+_DETECTOR_DEFAULTS = DetectorConfig()
+
+
 class DetectorSettings(_Strict):
     """NIRC2 InSb detector numbers (the fields of sim.detector.DetectorConfig, + throughput)."""
 
-    gain_e_per_dn: float = Field(4.0, gt=0.0, le=100.0)
-    read_noise_e: float = Field(80.0, ge=0.0, le=1000.0)
-    mcds_reads: int = Field(8, ge=1, le=128)
-    dark_e_per_s: float = Field(0.05, ge=0.0, le=100.0)
-    sky_e_per_s_px: float = Field(3.0e4, ge=0.0, le=1e6)
-    saturation_dn: float = Field(10000.0, ge=100.0, le=1e6)
-    linear_limit_dn: float = Field(5000.0, ge=10.0, le=1e6)
-    nonlinearity_at_saturation: float = Field(0.03, ge=0.0, le=0.25)
-    glow_sigma_px: float = Field(12.0, gt=0.0, le=100.0)
-    glow_contrast: float = Field(0.03, ge=0.0, le=10.0)
-    bad_pixel_fraction: float = Field(0.002, ge=0.0, le=0.1)
-    hot_fraction: float = Field(0.5, ge=0.0, le=1.0)
-    hot_rate_min_e_per_s: float = Field(1.0e4, gt=0.0, le=1e9)
-    hot_rate_max_e_per_s: float = Field(1.0e6, gt=0.0, le=1e9)
-    dead_response: float = Field(0.0, ge=0.0, le=1.0)
-    prnu_rms: float = Field(0.0, ge=0.0, le=0.5)
-    seed: int = Field(20150609, ge=0)
+    gain_e_per_dn: float = Field(_DETECTOR_DEFAULTS.gain_e_per_dn, gt=0.0, le=100.0)
+    read_noise_e: float = Field(_DETECTOR_DEFAULTS.read_noise_e, ge=0.0, le=1000.0)
+    mcds_reads: int = Field(_DETECTOR_DEFAULTS.mcds_reads, ge=1, le=128)
+    dark_e_per_s: float = Field(_DETECTOR_DEFAULTS.dark_e_per_s, ge=0.0, le=100.0)
+    sky_e_per_s_px: float = Field(_DETECTOR_DEFAULTS.sky_e_per_s_px, ge=0.0, le=1e6)
+    saturation_dn: float = Field(_DETECTOR_DEFAULTS.saturation_dn, ge=100.0, le=1e6)
+    linear_limit_dn: float = Field(_DETECTOR_DEFAULTS.linear_limit_dn, ge=10.0, le=1e6)
+    nonlinearity_at_saturation: float = Field(
+        _DETECTOR_DEFAULTS.nonlinearity_at_saturation, ge=0.0, le=0.25
+    )
+    glow_sigma_px: float = Field(_DETECTOR_DEFAULTS.glow_sigma_px, gt=0.0, le=100.0)
+    glow_contrast: float = Field(_DETECTOR_DEFAULTS.glow_contrast, ge=0.0, le=10.0)
+    bad_pixel_fraction: float = Field(_DETECTOR_DEFAULTS.bad_pixel_fraction, ge=0.0, le=0.1)
+    hot_fraction: float = Field(_DETECTOR_DEFAULTS.hot_fraction, ge=0.0, le=1.0)
+    hot_rate_min_e_per_s: float = Field(_DETECTOR_DEFAULTS.hot_rate_min_e_per_s, gt=0.0, le=1e9)
+    hot_rate_max_e_per_s: float = Field(_DETECTOR_DEFAULTS.hot_rate_max_e_per_s, gt=0.0, le=1e9)
+    dead_response: float = Field(_DETECTOR_DEFAULTS.dead_response, ge=0.0, le=1.0)
+    prnu_rms: float = Field(_DETECTOR_DEFAULTS.prnu_rms, ge=0.0, le=0.5)
+    seed: int = Field(_DETECTOR_DEFAULTS.seed, ge=0)
     throughput: float = Field(0.3, gt=0.0, le=1.0)
 
 
