@@ -25,13 +25,24 @@ class CameraSettings:
     duration_s: float | None = None   # sky time one frame takes (integration + overheads)
 
 
-def centered_origin(subarray: int, center_px: tuple[float, float] | None = None) -> tuple[int, int]:
-    """Full-frame origin of a sub-array centred on `center_px` (default the detector centre)."""
-    cx, cy = center_px if center_px is not None else ((FULL_FRAME_PX - 1) / 2,) * 2
+def centered_origin(
+    subarray: int,
+    center_px: tuple[float, float] | None = None,
+    *,
+    full_frame_px: int = FULL_FRAME_PX,
+    clamp: bool = True,
+) -> tuple[int, int]:
+    """Full-frame origin of a sub-array centred on `center_px` (default the detector centre).
+
+    The one placement rule of the project (camera drivers, mocks and the simulator share it):
+    half-pixel ties round up; with clamp the sub-array is kept on the detector.
+    """
+    cx, cy = center_px if center_px is not None else ((full_frame_px - 1) / 2,) * 2
     half = (subarray - 1) / 2
-    # half-pixel ties round up, as the simulator and NIRC2's sub-array placement do
-    x0 = min(max(math.floor(cx - half + 0.5), 0), FULL_FRAME_PX - subarray)
-    y0 = min(max(math.floor(cy - half + 0.5), 0), FULL_FRAME_PX - subarray)
+    x0, y0 = math.floor(cx - half + 0.5), math.floor(cy - half + 0.5)
+    if clamp:
+        x0 = min(max(x0, 0), full_frame_px - subarray)
+        y0 = min(max(y0, 0), full_frame_px - subarray)
     return (int(x0), int(y0))
 
 

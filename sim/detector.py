@@ -9,6 +9,8 @@ from typing import Any, Self
 
 import numpy as np
 
+from instruments.camera import centered_origin
+
 __all__ = [
     "MIN_ITIME_S",
     "SAMPMODES",
@@ -49,12 +51,7 @@ def star_photon_rate(
 def subarray_origin(size: int, full_frame_px: int = 1024,
                     center_px: tuple[float, float] | None = None) -> tuple[int, int]:
     """Full-frame origin (x0, y0) of a size-px sub-array, centred on the detector by default."""
-    if center_px is None:
-        o = (full_frame_px - size) // 2
-        return o, o
-    x0 = math.floor(center_px[0] - (size - 1) / 2.0 + 0.5)
-    y0 = math.floor(center_px[1] - (size - 1) / 2.0 + 0.5)
-    return (min(max(x0, 0), full_frame_px - size), min(max(y0, 0), full_frame_px - size))
+    return centered_origin(size, center_px, full_frame_px=full_frame_px)
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from instruments.camera import centered_origin
 from qacitsd.logs import get_logger
 from sim.config import Scenario, SimConfig, parse_change
 from sim.detector import Detector, DetectorConfig, star_photon_rate
@@ -209,9 +210,7 @@ class World:
                 ) from None
             if not (math.isfinite(cx) and math.isfinite(cy)):
                 raise ValueError(f"subarray_center must be finite, got {subarray_center!r}")
-        # Python round (half to even), as sim.detector.subarray_origin does.
-        x0 = round(cx - (subarray - 1) / 2.0)
-        y0 = round(cy - (subarray - 1) / 2.0)
+        x0, y0 = centered_origin(subarray, (cx, cy), full_frame_px=n_full, clamp=False)
         if x0 < 0 or y0 < 0 or x0 + subarray > n_full or y0 + subarray > n_full:
             raise ValueError(
                 f"a {subarray} px sub-array centred on ({cx}, {cy}) has origin ({x0}, {y0}) and "

@@ -89,7 +89,7 @@ def test_configure_rejects_what_nirc2_cannot_do(cfg, kwargs, match) -> None:
 def test_configure_centres_subarrays(cfg) -> None:
     w = _world(cfg, "ideal")
     assert w.configure(0.02, 100, 256, 2).origin_px == (384, 384)
-    assert w.configure(0.02, 100, 256, 2, subarray_center=(542, 497)).origin_px == (414, 370)
+    assert w.configure(0.02, 100, 256, 2, subarray_center=(542, 497)).origin_px == (415, 370)
 
 
 def test_offaxis_psf_and_sky_frames_look_as_calibration_expects(cfg) -> None:
