@@ -100,6 +100,9 @@ def _add_estimate(sub: argparse._SubParsersAction) -> None:
                       help="off-axis PSF frame (same exposure as IMAGE); F_psf from psf_flux")
     p.add_argument("--psf-at", nargs=2, type=float, metavar=("PX", "PY"),
                    help="star position in PSF.fits (0-based pixels of that frame)")
+    p.add_argument("--psf-sky", metavar="PSF_SKY.fits",
+                   help="sky frame for PSF.fits (same settings, star away): removes hot pixels "
+                        "and the vortex glow from F_psf")
     p.add_argument("--sky", metavar="SKY.fits",
                    help="sky frame (or cube matching IMAGE) subtracted from each frame")
     p.add_argument("--mask", metavar="MASK.fits",
@@ -118,8 +121,8 @@ def _run_estimate(args: argparse.Namespace) -> int:
 
     if args.psf is not None and args.psf_at is None:
         raise CliError("--psf needs --psf-at PX PY (the star position in the PSF frame)")
-    if args.psf is None and args.psf_at is not None:
-        raise CliError("--psf-at is only used with --psf")
+    if args.psf is None and (args.psf_at is not None or args.psf_sky is not None):
+        raise CliError("--psf-at and --psf-sky are only used with --psf")
     model_path = args.model or str(default_model_path())
     try:
         model = load_model(model_path)
@@ -149,6 +152,13 @@ def _run_estimate(args: argparse.Namespace) -> int:
         if args.psf is not None:
             psf_stack = _planes(_read_fits(args.psf, "psf"), args.psf, "psf")
             psf_frame = psf_stack.astype(np.float64).mean(axis=0)
+            if args.psf_sky is not None:
+                psf_sky = _planes(_read_fits(args.psf_sky, "psf sky"), args.psf_sky, "psf sky")
+                if psf_sky.shape[1:] != psf_frame.shape:
+                    raise CliError(f"psf sky {args.psf_sky}: frame shape "
+                                   f"{tuple(psf_sky.shape[1:])} differs from the PSF frame "
+                                   f"{tuple(psf_frame.shape)}")
+                psf_frame = psf_frame - psf_sky.astype(np.float64).mean(axis=0)
             fpsf = psf_flux(psf_frame, tuple(args.psf_at), args.lod,
                             radius_lod=model.psf_radius_lod,
                             sky_annulus_lod=model.psf_sky_annulus_lod)

@@ -102,6 +102,25 @@ def test_cube_gives_one_json_object_per_plane_matching_the_library(files) -> Non
     assert objs[0]["di_outer"][0] > 0 and objs[1]["di_outer"][1] < 0
 
 
+def test_psf_sky_removes_hot_pixels_from_the_normaliser(files, tmp_path: pathlib.Path) -> None:
+    psf = fits.getdata(files["psf"]).astype(np.float32)
+    hot = np.full(psf.shape, 30.0, dtype=np.float32)
+    hot[105, 98] = 5e4          # a hot pixel inside the 4 λ/D aperture, in both frames
+    fits.writeto(tmp_path / "psf-hot.fits", psf + hot - 30.0)
+    fits.writeto(tmp_path / "psf-sky.fits", hot)
+    common = ["estimate", str(files["cube"]), "--center", "64.3", "63.6", "--lod", "9",
+              "--psf", str(tmp_path / "psf-hot.fits"), "--psf-at", "100.2", "99.7",
+              "--sky", str(files["sky"]), "--json"]
+    raw = json.loads(run(*common).stdout.splitlines()[0])
+    clean = json.loads(run(*common, "--psf-sky", str(tmp_path / "psf-sky.fits")).stdout
+                       .splitlines()[0])
+    assert raw["psf_flux"] == pytest.approx(2e5 + 5e4, rel=1e-3)
+    assert clean["psf_flux"] == pytest.approx(2e5, rel=1e-3)
+    r = run("estimate", str(files["cube"]), "--center", "64.3", "63.6", "--lod", "9",
+            "--psf-flux", "5e4", "--psf-sky", str(tmp_path / "psf-sky.fits"))
+    assert r.returncode == 2 and "only used with --psf" in r.stderr
+
+
 def test_psf_flux_option_nan_pixel_and_table_output(files) -> None:
     r = run("estimate", str(files["single"]), "--center", "64.3", "63.6", "--lod", "9",
             "--psf-flux", "5e4", "--sky", str(files["sky"]), "--json")
