@@ -64,7 +64,7 @@ class DetectorConfig:
     dark_e_per_s: float = 0.05
     sky_e_per_s_px: float = 3.0e4
     saturation_dn: float = 10000.0      # per coadd: a coadd never reads more
-    linear_limit_dn: float = 5000.0     # exactly linear below this (per coadd)
+    linear_limit_dn: float = 8000.0     # exactly linear below this (per coadd; keep < 8000 DN)
     nonlinearity_at_saturation: float = 0.03  # fractional deficit at saturation_dn (quadratic)
     full_frame_px: int = 1024
     glow_sigma_px: float = 12.0         # vortex-centre glow: Gaussian sigma

@@ -85,7 +85,7 @@ def test_saturation_clips(det):
     lin = levels < 0.8 * c.linear_limit_dn
     assert np.allclose(frame[:, lin][good[:, lin]].reshape(-1).mean(),
                        coadds * levels[lin].mean(), rtol=0.01)
-    mid = (levels > 1.2 * c.linear_limit_dn) & (levels < 0.9 * c.saturation_dn)
+    mid = (levels > 1.05 * c.linear_limit_dn) & (levels < 0.95 * c.saturation_dn)
     col = np.flatnonzero(mid)[-1]
     assert frame[good[:, col], col].mean() < coadds * levels[col] * 0.995
     assert frame[good[:, col], col].mean() == pytest.approx(
