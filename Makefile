@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev]'
 	@touch $(STAMP)
 
-test: $(STAMP)
+test: $(STAMP) lint typecheck
 	$(BIN)/python -m pytest -q tests
 
 demo: $(STAMP)
@@ -24,10 +24,10 @@ bench: $(STAMP)
 	@set -e; for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b; done
 
 lint: $(STAMP)
-	$(BIN)/ruff check qacitsd instruments sim bench tests
+	$(BIN)/ruff check --quiet qacitsd instruments sim bench tests
 
 typecheck: $(STAMP)
-	$(BIN)/mypy qacitsd/estimator.py qacitsd/model.py
+	$(BIN)/mypy --no-error-summary qacitsd/estimator.py qacitsd/model.py qacitsd/logs.py
 
 clean:
 	rm -rf $(VENV)
