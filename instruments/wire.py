@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import contextvars
 import json
 import math
+import types
 import uuid
 from collections import Counter, OrderedDict
-from collections.abc import Awaitable, Callable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Coroutine, Generator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
@@ -395,11 +397,18 @@ class _Entry:
 
 
 class RequestServer:
-    """ROUTER socket + handler table + bounded request memory: nothing runs twice."""
+    """ROUTER socket + handler table + bounded request memory: nothing runs twice.
+
+    The socket is driven from the event loop's reader callback on its ZMQ_FD, with
+    non-blocking receives and sends (no zmq.asyncio futures: they cost several loop passes and
+    most of the CPU of a request).  A handler's first step runs in that callback; only a
+    handler that suspends gets a task (so `asyncio.current_task()` is None until the first
+    suspension).
+    """
 
     def __init__(
         self,
-        socket: zmq.asyncio.Socket,
+        socket: zmq.Socket[Any],
         handlers: Mapping[str, Handler | Command],
         *,
         name: str,
@@ -409,6 +418,10 @@ class RequestServer:
         max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES,
     ) -> None:
         self.socket = socket
+        # a plain (blocking-API) view on the same libzmq socket: the caller keeps ownership
+        # of `socket` (and closes it); we only ever use the view with NOBLOCK
+        self._sock: zmq.Socket[Any] = (
+            socket if type(socket) is zmq.Socket else zmq.Socket.shadow(socket.underlying))
         self.name = name
         self.commands: dict[str, Command] = {
             k: v if isinstance(v, Command) else Command(v) for k, v in handlers.items()
@@ -423,12 +436,16 @@ class RequestServer:
         self.runs: Counter[str] = Counter()           # handler invocations per command
         self._memory: OrderedDict[str, _Entry] = OrderedDict()
         self._stored_bytes = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._fd = -1
+        self._draining = False
+        self._drain_scheduled = False
         self.log = get_logger("instruments.wire.server", server=name, endpoint=self.endpoint)
 
     @classmethod
     def bind(
         cls,
-        context: zmq.asyncio.Context,
+        context: zmq.Context[Any],
         endpoint: str,
         handlers: Mapping[str, Handler | Command],
         *,
@@ -467,22 +484,27 @@ class RequestServer:
 
     async def serve(self) -> None:
         """Receive and dispatch until cancelled; one bad message never stops the loop."""
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        self._fd = self._sock.getsockopt(zmq.FD)
+        loop.add_reader(self._fd, self._drain)
         try:
-            while True:
-                frames = await self.socket.recv_multipart(copy=False)
-                try:
-                    await self._dispatch(frames)
-                except zmq.ZMQError as exc:
-                    self.log.warning("send_failed", error=str(exc))
-                except Exception:  # a bug in dispatch must not take the server down
-                    self.log.exception("dispatch_failed")
+            self._drain()   # messages queued before we watched the FD raise no new edge
+            await loop.create_future()   # until cancelled
         finally:
+            self._unwatch()
             for entry in list(self._memory.values()):
                 if entry.task is not None and not entry.task.done():
                     entry.task.cancel()
 
+    def _unwatch(self) -> None:
+        if self._loop is not None and self._fd >= 0 and not self._loop.is_closed():
+            self._loop.remove_reader(self._fd)
+        self._fd = -1
+
     async def close(self) -> None:
         """Cancel running work and close the socket."""
+        self._unwatch()
         for entry in list(self._memory.values()):
             if entry.task is not None and not entry.task.done():
                 entry.task.cancel()
@@ -491,15 +513,56 @@ class RequestServer:
             await asyncio.wait(tasks, timeout=2.0)
         self.socket.close(0)
 
-    async def _send(self, envelope: list[bytes], frames: list[Part]) -> None:
-        await self.socket.send_multipart([*envelope, *frames], copy=False)
+    def _drain(self) -> None:
+        """Receive and dispatch everything queued.
 
-    async def _error(self, envelope: list[bytes], rid: str | None, code: str, message: str) -> None:
+        ZMQ_FD is edge-triggered: it signals once when the socket's state changes, and any
+        send or EVENTS query may consume that edge, so we read until EVENTS shows no input.
+        A burst is cut after `_BATCH` messages (the rest is picked up on the next loop pass)
+        so other tasks keep running.
+        """
+        self._drain_scheduled = False
+        if self._draining or self._fd < 0 or self.socket.closed:
+            return
+        self._draining = True
+        try:
+            for _ in range(_BATCH):
+                if not self._sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+                    return
+                try:
+                    frames = self._sock.recv_multipart(zmq.NOBLOCK, copy=False)
+                except zmq.Again:
+                    return
+                try:
+                    self._dispatch(frames)
+                except zmq.ZMQError as exc:
+                    self.log.warning("send_failed", error=str(exc))
+                except Exception:  # a bug in dispatch must not take the server down
+                    self.log.exception("dispatch_failed")
+            self._schedule_drain()
+        finally:
+            self._draining = False
+
+    def _schedule_drain(self) -> None:
+        if not self._drain_scheduled and self._loop is not None and self._fd >= 0:
+            self._drain_scheduled = True
+            self._loop.call_soon(self._drain)
+
+    def _send(self, envelope: list[bytes], frames: list[Part]) -> None:
+        if self.socket.closed:
+            raise zmq.ZMQError(zmq.ENOTSOCK, "socket closed")
+        # a ROUTER never blocks: at a peer's high-water mark it drops the message
+        self._sock.send_multipart([*envelope, *frames], zmq.NOBLOCK, copy=False)
+        if not self._draining and self._fd >= 0 and self._sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+            # the send may have consumed the FD's edge for a request that arrived meanwhile
+            self._schedule_drain()
+
+    def _error(self, envelope: list[bytes], rid: str | None, code: str, message: str) -> None:
         self.log.warning("request_rejected", request_id=rid, code=code, reason=message)
         header = ReplyHeader(id=rid, ok=False, error=ErrorInfo(code=code, message=message))
-        await self._send(envelope, encode(header))
+        self._send(envelope, encode(header))
 
-    async def _dispatch(self, frames: list[zmq.Frame]) -> None:
+    def _dispatch(self, frames: list[zmq.Frame]) -> None:
         # envelope = routing id (+ an empty delimiter if the peer sent one)
         n_env = 2 if len(frames) > 1 and len(frames[1]) == 0 else 1
         envelope = [f.bytes for f in frames[:n_env]]
@@ -511,58 +574,58 @@ class RequestServer:
             return _guess_id(body[1].bytes) if ok else None
 
         if total > self.max_message_bytes:
-            await self._error(envelope, rid_guess(), TOO_LARGE,
-                              f"message is {total} bytes, limit {self.max_message_bytes}")
+            self._error(envelope, rid_guess(), TOO_LARGE,
+                        f"message is {total} bytes, limit {self.max_message_bytes}")
             return
         if len(body) < 2 or len(body) > 3:
-            await self._error(envelope, rid_guess(), BAD_MESSAGE,
-                              f"{len(body)} frames after the envelope, expected 2 or 3 "
-                              "([tag/version, JSON header, (payload)])")
+            self._error(envelope, rid_guess(), BAD_MESSAGE,
+                        f"{len(body)} frames after the envelope, expected 2 or 3 "
+                        "([tag/version, JSON header, (payload)])")
             return
         try:
             parse_tag(body[0].buffer)
         except ProtocolError as exc:
-            await self._error(envelope, rid_guess(), exc.code, exc.message)
+            self._error(envelope, rid_guess(), exc.code, exc.message)
             return
         if len(body[1]) > self.max_header_bytes:
-            await self._error(envelope, None, TOO_LARGE,
-                              f"header is {len(body[1])} bytes, limit {self.max_header_bytes}")
+            self._error(envelope, None, TOO_LARGE,
+                        f"header is {len(body[1])} bytes, limit {self.max_header_bytes}")
             return
         header_raw = body[1].bytes
         try:
             req = RequestHeader.model_validate_json(header_raw)
         except ValidationError as exc:
-            await self._error(envelope, _guess_id(header_raw), BAD_MESSAGE,
-                              f"invalid request header: {_summary(exc)}")
+            self._error(envelope, _guess_id(header_raw), BAD_MESSAGE,
+                        f"invalid request header: {_summary(exc)}")
             return
         try:
             array = _payload(req.array, body[2:])
         except ProtocolError as exc:
-            await self._error(envelope, req.id, exc.code, exc.message)
+            self._error(envelope, req.id, exc.code, exc.message)
             return
-        await self._accept(envelope, req, array)
+        self._accept(envelope, req, array)
 
-    async def _accept(self, envelope: list[bytes], req: RequestHeader,
-                      array: np.ndarray | None) -> None:
+    def _accept(self, envelope: list[bytes], req: RequestHeader,
+                array: np.ndarray | None) -> None:
         entry = self._memory.get(req.id)
         if entry is not None:
             if entry.command != req.command:
-                await self._error(envelope, req.id, ID_CONFLICT,
-                                  f"id {req.id} was already used for {entry.command!r}")
+                self._error(envelope, req.id, ID_CONFLICT,
+                            f"id {req.id} was already used for {entry.command!r}")
                 return
             self.log.info("request_repeated", request_id=req.id, command=req.command,
                           finished=entry.reply is not None)
             if entry.reply is not None:
-                await self._send(envelope, entry.reply)   # answered from memory
+                self._send(envelope, entry.reply)   # answered from memory
             else:
                 entry.waiters.append(envelope)
-                await self._send(envelope, encode(AckHeader(id=req.id, command=req.command)))
+                self._send(envelope, encode(AckHeader(id=req.id, command=req.command)))
             return
         command = self.commands.get(req.command)
         if command is None:
             known = ", ".join(sorted(self.commands))
-            await self._error(envelope, req.id, UNKNOWN_COMMAND,
-                              f"unknown command {req.command!r} for {self.name} (known: {known})")
+            self._error(envelope, req.id, UNKNOWN_COMMAND,
+                        f"unknown command {req.command!r} for {self.name} (known: {known})")
             return
         sreq = ServerRequest(id=req.id, command=req.command, args=req.args, array=array,
                              token=req.token)
@@ -571,32 +634,22 @@ class RequestServer:
             with contextlib.suppress(Exception):
                 eta = command.eta_s(sreq)
         entry = _Entry(command=req.command, waiters=[envelope])
-        if command.immediate:
-            # quick and idempotent: run inline, no task, no ack, and not remembered (the
-            # memory's budget is kept for work that must not run twice)
-            await self._run(entry, command, sreq, inline=True)
-            return
-        self._memory[req.id] = entry
-        entry.task = asyncio.create_task(self._run(entry, command, sreq))
-        # The ack goes out in this same loop pass, right after the handler's first step: if
-        # the handler finished without suspending, its final reply is already on the wire and
-        # serves as the ack (one message saved); otherwise the ack precedes the reply.
-        ack = encode(AckHeader.model_construct(id=req.id, command=req.command, eta_s=eta))
-        asyncio.get_running_loop().call_soon(self._ack_unless_done, entry, envelope, ack)
+        if not command.immediate:
+            # immediate commands (quick and idempotent) are not remembered: the memory's
+            # budget is kept for work that must not run twice
+            self._memory[req.id] = entry
+        # The handler's first step runs now.  If it finishes without suspending, its final
+        # reply is already on the wire and serves as the ack (one message saved); otherwise
+        # the ack goes out now, before the reply can.  Immediate commands never send an ack.
+        entry.task = _start(self._run(entry, command, sreq))
+        if entry.task is not None and not command.immediate and entry.reply is None:
+            ack = encode(AckHeader.model_construct(id=req.id, command=req.command, eta_s=eta))
+            try:
+                self._send(envelope, ack)
+            except zmq.ZMQError as exc:
+                self.log.warning("send_failed", error=str(exc))
 
-    def _ack_unless_done(self, entry: _Entry, envelope: list[bytes], ack: list[Part]) -> None:
-        if entry.reply is not None:
-            return
-        # zmq.asyncio returns a Future (typed as Awaitable)
-        sent = asyncio.ensure_future(self.socket.send_multipart([*envelope, *ack], copy=False))
-        sent.add_done_callback(self._log_send_failure)
-
-    def _log_send_failure(self, fut: asyncio.Future[Any]) -> None:
-        if not fut.cancelled() and fut.exception() is not None:
-            self.log.warning("send_failed", error=str(fut.exception()))
-
-    async def _run(self, entry: _Entry, command: Command, req: ServerRequest, *,
-                   inline: bool = False) -> None:
+    async def _run(self, entry: _Entry, command: Command, req: ServerRequest) -> None:
         log = self.log
         ids = {"request_id": req.id, "command": req.command}   # bound per line: cheap path
         self.runs[req.command] += 1
@@ -608,8 +661,6 @@ class RequestServer:
             else:
                 frames = encode(ReplyHeader.model_construct(id=req.id, ok=True, result=value))
         except asyncio.CancelledError:
-            if inline:   # the serve loop itself is being cancelled
-                raise
             frames = encode(ReplyHeader(id=req.id, ok=False, error=ErrorInfo(
                 code=ABORTED, message=f"{req.command} aborted")))
             log.info("request_aborted", **ids)
@@ -638,7 +689,7 @@ class RequestServer:
         else:
             for env in waiters:
                 try:
-                    await self._send(env, frames)
+                    self._send(env, frames)
                 except zmq.ZMQError as exc:
                     log.warning("send_failed", error=str(exc), **ids)
         self._evict()
@@ -650,6 +701,40 @@ class RequestServer:
             if victim is None:
                 return
             self._stored_bytes -= self._memory.pop(victim).nbytes
+
+
+_BATCH = 64   # messages handled per reader callback before yielding to other tasks
+
+
+def _start(coro: Coroutine[Any, Any, None]) -> asyncio.Task[None] | None:
+    """Run a coroutine's first step now; wrap it in a task only if it suspends."""
+    context = contextvars.copy_context()   # like a task: its context changes stay its own
+    try:
+        waiting_on = context.run(coro.send, None)
+    except StopIteration:
+        return None
+    except BaseException:
+        coro.close()
+        raise
+    return asyncio.get_running_loop().create_task(_resume(coro, waiting_on), context=context)
+
+
+@types.coroutine
+def _resume(coro: Coroutine[Any, Any, None], waiting_on: Any) -> Generator[Any, Any, None]:
+    """Hand a coroutine that suspended outside any task over to a task, step by step."""
+    while True:
+        try:
+            sent = yield waiting_on   # the task waits on what the coroutine awaits
+        except BaseException as exc:   # e.g. cancellation: deliver it to the coroutine
+            try:
+                waiting_on = coro.throw(exc)
+            except StopIteration:
+                return
+        else:
+            try:
+                waiting_on = coro.send(sent)
+            except StopIteration:
+                return
 
 
 def _nbytes(part: Part) -> int:
@@ -676,15 +761,21 @@ class Reply:
 
 @dataclass
 class _Pending:
-    reply: asyncio.Future[tuple[ReplyHeader, np.ndarray | None]]
+    reply: asyncio.Future[tuple[ReplyHeader, np.ndarray | None] | None]   # None: timed out
     deadline: float               # loop time; an ack pushes it to ack + eta + timeout
     timeout_s: float
     frames: list[Part]
     acked_ever: bool = False
+    timer: asyncio.TimerHandle | None = None
 
 
 class RequestClient:
-    """DEALER client: timeout on every call, lazy-pirate rebuild, re-send under the same id."""
+    """DEALER client: timeout on every call, lazy-pirate rebuild, re-send under the same id.
+
+    The socket is driven from the event loop's reader callback on its ZMQ_FD with
+    non-blocking calls: a reply is decoded in that callback and wakes its caller directly (one
+    task switch per reply, no zmq.asyncio futures, no reader task).
+    """
 
     def __init__(
         self,
@@ -693,7 +784,7 @@ class RequestClient:
         name: str,
         timeout_s: float = 5.0,
         retries: int = 2,
-        context: zmq.asyncio.Context | None = None,
+        context: zmq.Context[Any] | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         hwm: int = DEFAULT_HWM,
         token: str | None = None,
@@ -707,52 +798,107 @@ class RequestClient:
         self.hwm = hwm
         self.token = token
         self.rebuilds = 0
-        self._socket: zmq.asyncio.Socket | None = None
-        self._reader: asyncio.Task[None] | None = None
+        self._socket: zmq.Socket[Any] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._fd = -1
         self._pending: dict[str, _Pending] = {}
+        self._writable: list[asyncio.Future[None]] = []   # senders waiting below the HWM
         self.log = get_logger("instruments.wire.client", driver=name, endpoint=endpoint)
 
-    def _ensure(self) -> zmq.asyncio.Socket:
+    def _ensure(self) -> zmq.Socket[Any]:
         if self._socket is None:
-            sock = self.context.socket(zmq.DEALER)
+            loop = asyncio.get_running_loop()
+            sock: zmq.Socket[Any] = self.context.socket(zmq.DEALER, socket_class=zmq.Socket)
             configure_socket(sock, max_message_bytes=self.max_message_bytes, hwm=self.hwm)
             sock.connect(self.endpoint)
-            self._socket = sock
-            self._reader = asyncio.create_task(self._read(sock))
+            self._socket, self._loop = sock, loop
+            self._fd = sock.getsockopt(zmq.FD)
+            loop.add_reader(self._fd, self._on_events)
         return self._socket
 
-    async def _read(self, sock: zmq.asyncio.Socket) -> None:
-        loop = asyncio.get_running_loop()
+    def _on_events(self) -> None:
+        """Route every queued ack and reply, and wake senders if there is room.
+
+        ZMQ_FD is edge-triggered (any send or EVENTS query may consume the edge), so this
+        runs after each send too, and reads until EVENTS shows no input.
+        """
+        sock = self._socket
+        if sock is None:
+            return
         while True:
-            frames = await sock.recv_multipart(copy=False)
+            events = sock.getsockopt(zmq.EVENTS)
+            if events & zmq.POLLOUT and self._writable:
+                for fut in self._writable:
+                    if not fut.done():
+                        fut.set_result(None)
+                self._writable.clear()
+            if not events & zmq.POLLIN:
+                return
             try:
-                header, array = decode_server_message(frames)
-            except ProtocolError as exc:
-                self.log.warning("bad_reply", code=exc.code, reason=exc.message)
-                continue
-            pending = self._pending.get(header.id) if header.id else None
-            if pending is None:
-                # a late answer to an attempt we gave up on, or an unmatched error reply
-                self.log.debug("unmatched_reply", request_id=header.id, kind=header.kind)
-                continue
-            if isinstance(header, AckHeader):
-                if not pending.acked_ever:
-                    # extend the deadline without waking the caller: one wake-up per request
-                    pending.acked_ever = True
-                    pending.deadline = max(pending.deadline, loop.time() + (header.eta_s or 0.0)
-                                           + pending.timeout_s)
-            elif not pending.reply.done():
+                frames = sock.recv_multipart(zmq.NOBLOCK, copy=False)
+            except zmq.Again:
+                return
+            self._route(frames)
+
+    def _route(self, frames: list[zmq.Frame]) -> None:
+        try:
+            header, array = decode_server_message(frames)
+        except ProtocolError as exc:
+            self.log.warning("bad_reply", code=exc.code, reason=exc.message)
+            return
+        pending = self._pending.get(header.id) if header.id else None
+        if pending is None:
+            # a late answer to an attempt we gave up on, or an unmatched error reply
+            self.log.debug("unmatched_reply", request_id=header.id, kind=header.kind)
+            return
+        if isinstance(header, AckHeader):
+            if not pending.acked_ever:
+                # extend the deadline without waking the caller: one wake-up per request
                 pending.acked_ever = True
-                pending.reply.set_result((header, array))
+                assert self._loop is not None
+                pending.deadline = max(pending.deadline, self._loop.time()
+                                       + (header.eta_s or 0.0) + pending.timeout_s)
+        elif not pending.reply.done():
+            pending.acked_ever = True
+            pending.reply.set_result((header, array))
+
+    def _send(self, frames: list[Part]) -> bool:
+        """One non-blocking send; False at the high-water mark."""
+        sock = self._ensure()
+        try:
+            sock.send_multipart(frames, zmq.NOBLOCK, copy=False)
+        except zmq.Again:
+            return False
+        finally:
+            self._on_events()   # the send may have consumed the FD's edge
+        return True
+
+    async def _send_within(self, frames: list[Part], timeout_s: float) -> bool:
+        """Send, waiting at most `timeout_s` for room below the high-water mark."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while not self._send(frames):
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                return False
+            room = loop.create_future()
+            self._writable.append(room)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(room, remaining)
+        return True
 
     def _drop_socket(self) -> None:
-        if self._reader is not None:
-            self._reader.cancel()
-            self._reader = None
         if self._socket is not None:
+            if self._loop is not None and not self._loop.is_closed():
+                self._loop.remove_reader(self._fd)
             self._socket.close(0)
             self._socket = None
+            self._fd = -1
             self.rebuilds += 1
+        for fut in self._writable:   # let waiting senders retry on the next socket
+            if not fut.done():
+                fut.set_result(None)
+        self._writable.clear()
 
     def rebuild(self, *, keep_id: str | None = None) -> None:
         """Drop the socket (and anything queued in it) and connect afresh.
@@ -764,10 +910,9 @@ class RequestClient:
         """
         self._drop_socket()
         others = [p for rid, p in self._pending.items() if rid != keep_id and not p.reply.done()]
-        if others:
-            sock = self._ensure()
-            for p in others:
-                sock.send_multipart(p.frames, copy=False)
+        for p in others:
+            if not self._send(p.frames):   # a fresh socket has room; if not, they time out
+                self.log.warning("resend_dropped_at_hwm")
 
     def close(self) -> None:
         """Close the socket; calls still in flight time out."""
@@ -795,22 +940,14 @@ class RequestClient:
                                      token=self.token)
         loop = asyncio.get_running_loop()
         acked = False
+        pending: _Pending | None = None
         try:
             for attempt in range(1, attempts + 1):
                 pending = _Pending(reply=loop.create_future(), deadline=loop.time() + timeout,
                                    timeout_s=timeout, frames=frames)
                 self._pending[rid] = pending
-                sock = self._ensure()
-                sent = asyncio.ensure_future(sock.send_multipart(frames, copy=False))
                 got = None
-                try:
-                    if not sent.done():   # only at the high-water mark: bound the wait
-                        await asyncio.wait_for(sent, timeout)
-                    else:
-                        sent.result()
-                except TimeoutError:
-                    pass
-                else:
+                if self._send(frames) or await self._send_within(frames, timeout):
                     got = await self._await_reply(pending)
                 acked = acked or pending.acked_ever
                 if got is not None:
@@ -828,15 +965,25 @@ class RequestClient:
             raise InstrumentTimeout(self.name, self.endpoint, command, timeout,
                                     attempts=attempts, acked=acked)
         finally:
+            if pending is not None and pending.timer is not None:
+                pending.timer.cancel()
             self._pending.pop(rid, None)
 
     async def _await_reply(
         self, pending: _Pending
     ) -> tuple[ReplyHeader, np.ndarray | None] | None:
+        """The final reply, or None once the deadline (pushed back by an ack) has passed."""
+        if not pending.reply.done():
+            # one timer per attempt, re-armed when an ack has moved the deadline
+            pending.timer = asyncio.get_running_loop().call_at(
+                pending.deadline, self._expire, pending)
+        return await pending.reply
+
+    def _expire(self, pending: _Pending) -> None:
+        if pending.reply.done():
+            return
         loop = asyncio.get_running_loop()
-        while not pending.reply.done():
-            remaining = pending.deadline - loop.time()
-            if remaining <= 0:
-                return None
-            await asyncio.wait((pending.reply,), timeout=remaining)
-        return pending.reply.result()
+        if loop.time() < pending.deadline:
+            pending.timer = loop.call_at(pending.deadline, self._expire, pending)
+        else:
+            pending.reply.set_result(None)
