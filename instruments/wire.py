@@ -15,8 +15,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import contextvars
+import functools
 import json
 import math
+import os
+import re
 import types
 import uuid
 from collections import Counter, OrderedDict
@@ -25,8 +28,10 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 import numpy as np
+import pydantic_core
 import zmq
 import zmq.asyncio
+import zmq.backend
 from pydantic import (
     BaseModel,
     ConfigDict,
@@ -73,6 +78,18 @@ _ALLOWED_KINDS = frozenset("biufc")
 # Schemas
 
 
+@functools.lru_cache(maxsize=64)
+def _checked_dtype(value: str) -> str:
+    """numpy's canonical str of a plain dtype; cached: every array header names one."""
+    try:
+        dt = np.dtype(value)
+    except TypeError as exc:
+        raise ValueError(f"unknown dtype {value!r}") from exc
+    if dt.kind not in _ALLOWED_KINDS or dt.fields is not None or dt.subdtype is not None:
+        raise ValueError(f"dtype {value!r} not allowed (plain bool/int/uint/float/complex)")
+    return dt.str
+
+
 class ArraySpec(BaseModel):
     """Describes the raw payload frame: numpy dtype string (byte order explicit) and shape."""
 
@@ -85,13 +102,7 @@ class ArraySpec(BaseModel):
     @field_validator("dtype")
     @classmethod
     def _plain_dtype(cls, value: str) -> str:
-        try:
-            dt = np.dtype(value)
-        except TypeError as exc:
-            raise ValueError(f"unknown dtype {value!r}") from exc
-        if dt.kind not in _ALLOWED_KINDS or dt.fields is not None or dt.subdtype is not None:
-            raise ValueError(f"dtype {value!r} not allowed (plain bool/int/uint/float/complex)")
-        return dt.str
+        return _checked_dtype(value)
 
     @field_validator("shape")
     @classmethod
@@ -193,7 +204,12 @@ _SERVER_MESSAGE: TypeAdapter[AckHeader | ReplyHeader] = TypeAdapter(ServerMessag
 
 def new_request_id() -> str:
     """A fresh random request id (UUID4): never repeats, even across restarts."""
-    return str(uuid.uuid4())
+    # what uuid.uuid4() does, without building a UUID object (a quarter of the cost)
+    raw = bytearray(os.urandom(16))
+    raw[6] = (raw[6] & 0x0F) | 0x40   # version 4
+    raw[8] = (raw[8] & 0x3F) | 0x80   # RFC 4122 variant
+    h = raw.hex()
+    return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
 
 
 def tag_frame(version: int = PROTOCOL_VERSION) -> bytes:
@@ -232,6 +248,10 @@ def array_spec(array: np.ndarray) -> tuple[ArraySpec, np.ndarray]:
     return ArraySpec.model_construct(dtype=arr.dtype.str, shape=tuple(arr.shape)), arr
 
 
+def _frame_bytes(frame: zmq.Frame | bytes | memoryview) -> bytes:
+    return frame.bytes if isinstance(frame, zmq.Frame) else bytes(frame)
+
+
 def _buffer(frame: zmq.Frame | bytes | memoryview) -> memoryview:
     return frame.buffer if isinstance(frame, zmq.Frame) else memoryview(frame)
 
@@ -258,6 +278,31 @@ def encode(header: BaseModel, array: np.ndarray | None = None) -> list[Part]:
     return [_TAG, header.model_dump_json(exclude_none=True).encode(), arr]
 
 
+def _to_json(obj: Any) -> bytes:
+    # the same rules as model_dump_json: NaN and infinities become null
+    return pydantic_core.to_json(obj, inf_nan_mode="null")
+
+
+def _encode_reply(rid: str, result: Any, array: np.ndarray | None = None) -> list[Part]:
+    """Frames of an ok final reply, serialized like `encode(ReplyHeader(...))` would."""
+    # trusted outbound: a plain dict through pydantic's serializer skips building the model
+    header: dict[str, Any] = {"kind": "reply", "id": rid, "ok": True}
+    if result is not None:
+        header["result"] = result
+    if array is None:
+        return [_TAG, _to_json(header)]
+    spec, arr = array_spec(array)
+    header["array"] = {"dtype": spec.dtype, "shape": spec.shape, "order": "C"}
+    return [_TAG, _to_json(header), arr]
+
+
+def _encode_ack(rid: str, command: str, eta_s: float | None) -> list[Part]:
+    header: dict[str, Any] = {"kind": "ack", "id": rid, "command": command}
+    if eta_s is not None:
+        header["eta_s"] = eta_s
+    return [_TAG, _to_json(header)]
+
+
 def encode_request(
     command: str,
     args: Mapping[str, Any] | None = None,
@@ -268,8 +313,36 @@ def encode_request(
 ) -> tuple[str, list[Part]]:
     """Build a request; returns (id, frames)."""
     rid = request_id or new_request_id()
-    header = RequestHeader(id=rid, command=command, args=dict(args or {}), token=token)
-    return rid, encode(header, array)
+    arg_dict = dict(args or {})
+    if (_COMMAND.fullmatch(command) is None or len(rid) > 64
+            or (request_id is not None and not _is_uuid(request_id))
+            or (token is not None and len(token) > 256)
+            or not all(type(k) is str for k in arg_dict)):
+        # the model says what is wrong (a ValidationError naming the field)
+        header = RequestHeader(id=rid, command=command, args=arg_dict, token=token)
+        return rid, encode(header, array)
+    # valid: serialize the dict the model would dump (same keys, order and JSON rules)
+    fields: dict[str, Any] = {"kind": "request", "id": rid, "command": command, "args": arg_dict}
+    if array is None:
+        if token is not None:
+            fields["token"] = token
+        return rid, [_TAG, _to_json(fields)]
+    spec, arr = array_spec(array)
+    fields["array"] = {"dtype": spec.dtype, "shape": spec.shape, "order": "C"}
+    if token is not None:
+        fields["token"] = token
+    return rid, [_TAG, _to_json(fields), arr]
+
+
+_COMMAND = re.compile(r"[a-z][a-z0-9_.]{0,63}")   # RequestHeader.command's pattern
+
+
+def _is_uuid(value: str) -> bool:
+    try:
+        uuid.UUID(value)
+    except ValueError:
+        return False
+    return True
 
 
 def encode_event(topic: str, data: Mapping[str, Any], *, seq: int = 0,
@@ -306,13 +379,15 @@ def decode_server_message(
     """Parse what a DEALER receives: [tag, header, (payload)] → (ack or reply, array)."""
     if len(frames) not in (2, 3):
         raise ProtocolError(BAD_MESSAGE, f"reply has {len(frames)} frames, expected 2 or 3")
-    parse_tag(_buffer(frames[0]))
+    if _frame_bytes(frames[0]) != _TAG:   # the common case costs one comparison
+        parse_tag(_buffer(frames[0]))
     try:
-        header = _SERVER_MESSAGE.validate_json(bytes(_buffer(frames[1])))
+        header = _SERVER_MESSAGE.validate_json(_frame_bytes(frames[1]))
     except ValidationError as exc:
         raise ProtocolError(BAD_MESSAGE, f"bad reply header: {_summary(exc)}") from None
-    array = _payload(header.array, frames[2:]) if isinstance(header, ReplyHeader) else None
-    return header, array
+    if type(header) is AckHeader:
+        return header, None
+    return header, _payload(header.array, frames[2:])
 
 
 def _summary(exc: ValidationError) -> str:
@@ -331,6 +406,34 @@ def _guess_id(raw: bytes) -> str | None:
         return None
     rid = obj.get("id") if isinstance(obj, dict) else None
     return rid if isinstance(rid, str) and len(rid) <= 64 else None
+
+
+# Plain ints and the backend's send/recv: pyzmq's IntFlag arithmetic and its sugar wrappers
+# cost a few µs per call, and the hot path makes a dozen such calls per request.
+_EVENTS, _POLLIN, _POLLOUT = int(zmq.EVENTS), int(zmq.POLLIN), int(zmq.POLLOUT)
+_NOBLOCK, _SNDMORE, _RCVMORE = int(zmq.NOBLOCK), int(zmq.SNDMORE), int(zmq.RCVMORE)
+_backend_send = zmq.backend.Socket.send
+_backend_recv = zmq.backend.Socket.recv
+_backend_get = zmq.backend.Socket.get
+
+
+def _send_parts(sock: zmq.Socket[Any], parts: Sequence[Part]) -> None:
+    """Non-blocking multipart send; parts over pyzmq's copy threshold go without a copy."""
+    last = len(parts) - 1
+    for i, part in enumerate(parts):
+        _backend_send(sock, part, _NOBLOCK | _SNDMORE if i < last else _NOBLOCK, False, False)
+
+
+def _recv_parts(sock: zmq.Socket[Any]) -> list[zmq.Frame]:
+    """Non-blocking multipart receive as zmq.Frames (no copy); raises zmq.Again if empty."""
+    frames = [_backend_recv(sock, _NOBLOCK, False, False)]
+    while _backend_get(sock, _RCVMORE):
+        frames.append(_backend_recv(sock, _NOBLOCK, False, False))
+    return frames
+
+
+def _has_input(sock: zmq.Socket[Any]) -> bool:
+    return bool(_backend_get(sock, _EVENTS) & _POLLIN)
 
 
 def configure_socket(sock: zmq.Socket[Any], *, max_message_bytes: int, hwm: int) -> None:
@@ -527,10 +630,10 @@ class RequestServer:
         self._draining = True
         try:
             for _ in range(_BATCH):
-                if not self._sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+                if not _has_input(self._sock):
                     return
                 try:
-                    frames = self._sock.recv_multipart(zmq.NOBLOCK, copy=False)
+                    frames = _recv_parts(self._sock)
                 except zmq.Again:
                     return
                 try:
@@ -552,8 +655,8 @@ class RequestServer:
         if self.socket.closed:
             raise zmq.ZMQError(zmq.ENOTSOCK, "socket closed")
         # a ROUTER never blocks: at a peer's high-water mark it drops the message
-        self._sock.send_multipart([*envelope, *frames], zmq.NOBLOCK, copy=False)
-        if not self._draining and self._fd >= 0 and self._sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+        _send_parts(self._sock, [*envelope, *frames])
+        if not self._draining and self._fd >= 0 and _has_input(self._sock):
             # the send may have consumed the FD's edge for a request that arrived meanwhile
             self._schedule_drain()
 
@@ -643,7 +746,7 @@ class RequestServer:
         # the ack goes out now, before the reply can.  Immediate commands never send an ack.
         entry.task = _start(self._run(entry, command, sreq))
         if entry.task is not None and not command.immediate and entry.reply is None:
-            ack = encode(AckHeader.model_construct(id=req.id, command=req.command, eta_s=eta))
+            ack = _encode_ack(req.id, req.command, eta)
             try:
                 self._send(envelope, ack)
             except zmq.ZMQError as exc:
@@ -656,10 +759,9 @@ class RequestServer:
         try:
             value = await command.handler(req)
             if isinstance(value, Result):
-                frames = encode(ReplyHeader.model_construct(id=req.id, ok=True, result=value.value),
-                                value.array)
+                frames = _encode_reply(req.id, value.value, value.array)
             else:
-                frames = encode(ReplyHeader.model_construct(id=req.id, ok=True, result=value))
+                frames = _encode_reply(req.id, value)
         except asyncio.CancelledError:
             frames = encode(ReplyHeader(id=req.id, ok=False, error=ErrorInfo(
                 code=ABORTED, message=f"{req.command} aborted")))
@@ -826,16 +928,16 @@ class RequestClient:
         if sock is None:
             return
         while True:
-            events = sock.getsockopt(zmq.EVENTS)
-            if events & zmq.POLLOUT and self._writable:
+            events = _backend_get(sock, _EVENTS)
+            if events & _POLLOUT and self._writable:
                 for fut in self._writable:
                     if not fut.done():
                         fut.set_result(None)
                 self._writable.clear()
-            if not events & zmq.POLLIN:
+            if not events & _POLLIN:
                 return
             try:
-                frames = sock.recv_multipart(zmq.NOBLOCK, copy=False)
+                frames = _recv_parts(sock)
             except zmq.Again:
                 return
             self._route(frames)
@@ -866,7 +968,7 @@ class RequestClient:
         """One non-blocking send; False at the high-water mark."""
         sock = self._ensure()
         try:
-            sock.send_multipart(frames, zmq.NOBLOCK, copy=False)
+            _send_parts(sock, frames)
         except zmq.Again:
             return False
         finally:
