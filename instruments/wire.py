@@ -592,7 +592,10 @@ class RequestServer:
         self._fd = self._sock.getsockopt(zmq.FD)
         loop.add_reader(self._fd, self._drain)
         try:
-            self._drain()   # messages queued before we watched the FD raise no new edge
+            # messages queued before we watched the FD raise no new edge; drain them from a
+            # loop callback, like every other pass, so a handler's first step never runs
+            # inside this task
+            self._schedule_drain()
             await loop.create_future()   # until cancelled
         finally:
             self._unwatch()

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import zmq
 import zmq.asyncio
+from pydantic import ValidationError
 
 from instruments import wire
 from instruments.errors import InstrumentTimeout, ProtocolError, RemoteError
@@ -398,3 +399,157 @@ async def test_memory_byte_budget_bounds_stored_payloads(ctx: zmq.asyncio.Contex
     assert len(h.server._memory) == 2
     client.close()
     await h.close()
+
+
+# ------------------------------------------------------------------------------ hot paths
+
+
+def test_new_request_id_is_a_canonical_random_uuid4() -> None:
+    ids = {wire.new_request_id() for _ in range(1000)}
+    assert len(ids) == 1000
+    for rid in list(ids)[:50]:
+        parsed = uuid.UUID(rid)
+        assert parsed.version == 4 and parsed.variant == uuid.RFC_4122 and str(parsed) == rid
+
+
+@pytest.mark.parametrize(
+    ("command", "args", "array", "token"),
+    [
+        ("expose", None, None, None),
+        ("configure", {"itime_s": float("nan"), "b": [1, None], "t": (1, 2)}, None, "tok"),
+        ("put", {"a": 1}, np.ones((2, 2), ">i4"), None),
+        ("put", {}, np.ones(3), "t"),
+    ],
+)
+def test_fast_request_encoding_matches_the_model(command: str, args: dict[str, Any] | None,
+                                                 array: np.ndarray | None,
+                                                 token: str | None) -> None:
+    rid = str(uuid.uuid4())
+    _, fast = wire.encode_request(command, args, request_id=rid, array=array, token=token)
+    model = wire.encode(RequestHeader(id=rid, command=command, args=dict(args or {}),
+                                      token=token), array)
+    assert fast[:2] == model[:2]
+    assert RequestHeader.model_validate_json(fast[1]).id == rid
+
+
+@pytest.mark.parametrize("bad", [{"command": "Bad"}, {"command": "ok\n"},
+                                 {"command": "ok", "request_id": "nope"},
+                                 {"command": "ok", "token": "x" * 300}])
+def test_invalid_requests_still_fail_validation(bad: dict[str, Any]) -> None:
+    command = bad.pop("command")
+    with pytest.raises(ValidationError):
+        wire.encode_request(command, **bad)
+
+
+@pytest.mark.parametrize(
+    ("result", "array"),
+    [
+        ({"a": None, "n": float("nan"), "i": float("inf"), "t": (1, 2)}, None),
+        (None, None),
+        ({"x": [1]}, np.ones((2, 3), ">i4")),
+        ("s", np.zeros(0, np.float32)),
+    ],
+)
+def test_fast_reply_and_ack_encoding_match_the_model(result: Any,
+                                                     array: np.ndarray | None) -> None:
+    fast = wire._encode_reply("id1", result, array)
+    model = wire.encode(wire.ReplyHeader.model_construct(id="id1", ok=True, result=result), array)
+    assert fast[:2] == model[:2]
+    for eta in (None, 2.5):
+        assert wire._encode_ack("id1", "expose", eta) == wire.encode(
+            wire.AckHeader.model_construct(id="id1", command="expose", eta_s=eta))
+
+
+async def test_requests_queued_before_serve_and_bursts_are_all_answered(
+        ctx: zmq.asyncio.Context) -> None:
+    # ZMQ_FD is edge-triggered: messages already queued raise no new edge, and a burst longer
+    # than one reader pass must be picked up on later passes
+    endpoint = f"inproc://wire-{uuid.uuid4()}"
+
+    async def echo(req: ServerRequest) -> Any:
+        return req.args
+
+    server = RequestServer.bind(ctx, endpoint, {"echo": echo}, name="test")
+    raw = ctx.socket(zmq.DEALER)
+    raw.setsockopt(zmq.LINGER, 0)
+    raw.connect(endpoint)
+    n = 3 * wire._BATCH + 5
+    sent = []
+    for i in range(n):
+        rid, frames = wire.encode_request("echo", {"i": i})
+        sent.append(rid)
+        await raw.send_multipart(frames)
+    await asyncio.sleep(0.05)
+    task = asyncio.create_task(server.serve())
+    got = [await recv_reply(raw) for _ in range(n)]
+    assert [g.id for g in got] == sent and [g.result["i"] for g in got] == list(range(n))
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    await server.close()
+    raw.close()
+
+
+async def test_first_step_runs_inline_and_suspending_handlers_get_a_task(
+        ctx: zmq.asyncio.Context) -> None:
+    import contextvars
+
+    var: contextvars.ContextVar[str] = contextvars.ContextVar("var", default="unset")
+    seen: list[Any] = []
+
+    async def quick(req: ServerRequest) -> Any:
+        seen.append(("quick", var.get(), asyncio.current_task()))
+        var.set("changed by quick")   # must not leak into the next request
+        return {"ok": 1}
+
+    async def suspends(req: ServerRequest) -> Any:
+        seen.append(("before", var.get()))
+        var.set("mine")
+        await asyncio.sleep(0)
+        seen.append(("after", var.get(), asyncio.current_task() is not None))
+        return {"ok": 2}
+
+    async def status(req: ServerRequest) -> Any:
+        await asyncio.sleep(0)   # an immediate command that suspends: no ack, still answered
+        return {"ok": 3}
+
+    endpoint = f"inproc://wire-{uuid.uuid4()}"
+    server = RequestServer.bind(ctx, endpoint, {
+        "quick": quick, "suspends": suspends, "status": Command(status, immediate=True)},
+        name="test")
+    task = asyncio.create_task(server.serve())
+    raw = ctx.socket(zmq.DEALER)
+    raw.setsockopt(zmq.LINGER, 0)
+    raw.connect(endpoint)
+    for command, kinds, result in [("quick", ["reply"], {"ok": 1}),
+                                   ("suspends", ["ack", "reply"], {"ok": 2}),
+                                   ("status", ["reply"], {"ok": 3}),
+                                   ("quick", ["reply"], {"ok": 1})]:
+        rid, frames = wire.encode_request(command)
+        await raw.send_multipart(frames)
+        msgs = [(await recv(raw))[0] for _ in kinds]
+        assert [m.kind for m in msgs] == kinds and all(m.id == rid for m in msgs)
+        assert msgs[-1].result == result
+    assert seen[0] == ("quick", "unset", None)
+    assert seen[1] == ("before", "unset") and seen[2] == ("after", "mine", True)
+    assert seen[3] == ("quick", "unset", None)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    await server.close()
+    raw.close()
+
+
+async def test_send_at_the_high_water_mark_times_out(ctx: zmq.asyncio.Context) -> None:
+    # nobody reads the peer: the DEALER's queue fills, and the send is bounded by the timeout
+    endpoint = f"inproc://wire-{uuid.uuid4()}"
+    sink = ctx.socket(zmq.ROUTER)
+    sink.setsockopt(zmq.RCVHWM, 1)
+    sink.bind(endpoint)
+    client = RequestClient(endpoint, name="cli", context=ctx, timeout_s=0.1, retries=0, hwm=1)
+    calls = [asyncio.create_task(client.request("echo", {"i": i})) for i in range(8)]
+    results = await asyncio.gather(*calls, return_exceptions=True)
+    assert all(isinstance(r, InstrumentTimeout) for r in results)
+    assert all(not r.acked for r in results if isinstance(r, InstrumentTimeout))
+    client.close()
+    sink.close(0)
