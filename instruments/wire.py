@@ -385,7 +385,7 @@ def decode_server_message(
         header = _SERVER_MESSAGE.validate_json(_frame_bytes(frames[1]))
     except ValidationError as exc:
         raise ProtocolError(BAD_MESSAGE, f"bad reply header: {_summary(exc)}") from None
-    if type(header) is AckHeader:
+    if isinstance(header, AckHeader):
         return header, None
     return header, _payload(header.array, frames[2:])
 
@@ -412,9 +412,9 @@ def _guess_id(raw: bytes) -> str | None:
 # cost a few µs per call, and the hot path makes a dozen such calls per request.
 _EVENTS, _POLLIN, _POLLOUT = int(zmq.EVENTS), int(zmq.POLLIN), int(zmq.POLLOUT)
 _NOBLOCK, _SNDMORE, _RCVMORE = int(zmq.NOBLOCK), int(zmq.SNDMORE), int(zmq.RCVMORE)
-_backend_send = zmq.backend.Socket.send
-_backend_recv = zmq.backend.Socket.recv
-_backend_get = zmq.backend.Socket.get
+_backend_send: Any = zmq.backend.Socket.send
+_backend_recv: Any = zmq.backend.Socket.recv
+_backend_get: Any = zmq.backend.Socket.get
 
 
 def _send_parts(sock: zmq.Socket[Any], parts: Sequence[Part]) -> None:
@@ -589,7 +589,7 @@ class RequestServer:
         """Receive and dispatch until cancelled; one bad message never stops the loop."""
         loop = asyncio.get_running_loop()
         self._loop = loop
-        self._fd = self._sock.getsockopt(zmq.FD)
+        self._fd = int(self._sock.getsockopt(zmq.FD))
         loop.add_reader(self._fd, self._drain)
         try:
             # messages queued before we watched the FD raise no new edge; drain them from a
@@ -913,11 +913,12 @@ class RequestClient:
     def _ensure(self) -> zmq.Socket[Any]:
         if self._socket is None:
             loop = asyncio.get_running_loop()
-            sock: zmq.Socket[Any] = self.context.socket(zmq.DEALER, socket_class=zmq.Socket)
+            # a plain socket even from a zmq.asyncio context: we drive it without futures
+            sock: zmq.Socket[Any] = zmq.Socket(self.context, zmq.DEALER)
             configure_socket(sock, max_message_bytes=self.max_message_bytes, hwm=self.hwm)
             sock.connect(self.endpoint)
             self._socket, self._loop = sock, loop
-            self._fd = sock.getsockopt(zmq.FD)
+            self._fd = int(sock.getsockopt(zmq.FD))
             loop.add_reader(self._fd, self._on_events)
         return self._socket
 
