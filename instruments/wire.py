@@ -337,8 +337,13 @@ def encode_request(
 _COMMAND = re.compile(r"[a-z][a-z0-9_.]{0,63}")   # RequestHeader.command's pattern
 
 
+_CANONICAL_UUID = re.compile(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}")
+
+
 def _is_uuid(value: str) -> bool:
-    try:
+    if _CANONICAL_UUID.fullmatch(value):   # our own ids: no UUID object needed
+        return True
+    try:  # the other spellings uuid.UUID accepts (upper case, braces, urn:uuid:, no dashes)
         uuid.UUID(value)
     except ValueError:
         return False
@@ -784,11 +789,8 @@ class RequestServer:
             log.exception("request_crashed", **ids)
         entry.reply = frames
         entry.task = None
-        if self._memory.get(req.id) is entry:
-            entry.nbytes = sum(_nbytes(f) for f in frames)
-            self._stored_bytes += entry.nbytes
         waiters, entry.waiters = entry.waiters, []
-        if self.drop_replies[req.command] > 0:
+        if self.drop_replies.get(req.command, 0) > 0:
             self.drop_replies[req.command] -= 1
             log.warning("reply_dropped_by_fault_injection", **ids)
         else:
@@ -797,6 +799,10 @@ class RequestServer:
                     self._send(env, frames)
                 except zmq.ZMQError as exc:
                     log.warning("send_failed", error=str(exc), **ids)
+        # bookkeeping after the send: the reply is what the peer is waiting for
+        if self._memory.get(req.id) is entry:
+            entry.nbytes = sum(_nbytes(f) for f in frames)
+            self._stored_bytes += entry.nbytes
         self._evict()
 
     def _evict(self) -> None:
