@@ -105,20 +105,67 @@ async def _serve() -> None:
             msg = await raw.recv_multipart(copy=False)
             await raw.send_multipart([msg[0], b"QACITS/1", b"{}", frame], copy=False)
 
+    # the same bare ROUTER driven like RequestServer: loop reader on ZMQ_FD, NOBLOCK calls
+    fd_router = zmq.Socket(sync_ctx, zmq.ROUTER)
+    fd_router.setsockopt(zmq.LINGER, 0)
+    fd_router.bind("tcp://127.0.0.1:*")
+
+    def fd_loop() -> None:
+        while fd_router.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+            msg = fd_router.recv_multipart(zmq.NOBLOCK, copy=False)
+            fd_router.send_multipart([msg[0], b"QACITS/1", b"{}", frame], zmq.NOBLOCK,
+                                     copy=False)
+
+    loop = asyncio.get_running_loop()
+    loop.add_reader(fd_router.getsockopt(zmq.FD), fd_loop)
+    loop.call_soon(fd_loop)
     sys.stdout.write(json.dumps({"wire": server.endpoint, "plain": rep_ep[0],
-                                 "raw": raw.getsockopt_string(zmq.LAST_ENDPOINT)}) + "\n")
+                                 "raw": raw.getsockopt_string(zmq.LAST_ENDPOINT),
+                                 "fd": fd_router.getsockopt_string(zmq.LAST_ENDPOINT)}) + "\n")
     sys.stdout.flush()
     raw_task = asyncio.create_task(raw_loop())
     task = asyncio.create_task(server.serve())
-    await asyncio.get_running_loop().run_in_executor(None, sys.stdin.read)   # until EOF
+    await loop.run_in_executor(None, sys.stdin.read)   # until EOF
     task.cancel()
     raw_task.cancel()
+    loop.remove_reader(fd_router.getsockopt(zmq.FD))
+    fd_router.close(0)
     raw.close(0)
     await server.close()
     ctx.term()
 
 
 # ------------------------------------------------------------------------------ client
+
+
+class _FdDealer:
+    """A bare DEALER driven like RequestClient (loop reader on ZMQ_FD, NOBLOCK calls), with
+    none of the protocol: the floor of any asyncio client on this machine."""
+
+    def __init__(self, ctx: zmq.Context[Any], endpoint: str) -> None:
+        self.sock = zmq.Socket(ctx, zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.connect(endpoint)
+        self.loop = asyncio.get_running_loop()
+        self.fd = self.sock.getsockopt(zmq.FD)
+        self.waiter: asyncio.Future[None] | None = None
+        self.loop.add_reader(self.fd, self._wake)
+
+    def _wake(self) -> None:
+        if self.waiter is not None and not self.waiter.done():
+            self.waiter.set_result(None)
+
+    async def request(self, payload: bytes) -> list[zmq.Frame]:
+        self.sock.send(payload, zmq.NOBLOCK)
+        while not self.sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+            self.waiter = self.loop.create_future()
+            await self.waiter
+        return self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
+
+    def close(self) -> None:
+        self.loop.remove_reader(self.fd)
+        self.sock.close(0)
+
 
 
 def _pct(samples: list[float], q: float) -> float:
@@ -143,9 +190,11 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
     adealer = actx.socket(zmq.DEALER)
     adealer.setsockopt(zmq.LINGER, 0)
     adealer.connect(endpoints["raw"])
+    fdealer = _FdDealer(sctx, endpoints["fd"])
 
     small: dict[str, list[float]] = {"wire": [], "plain": [], "plain_async": []}
-    big: dict[str, list[float]] = {"wire": [], "wire_acked": [], "plain": [], "plain_async": []}
+    big: dict[str, list[float]] = {"wire": [], "wire_acked": [], "plain": [], "plain_async": [],
+                                   "plain_fd": []}
     checksum = float(_frame()[::97, ::89].sum())
     zero_copy = True
     clock = time.perf_counter_ns
@@ -196,11 +245,16 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
             parts = await adealer.recv_multipart(copy=False)
             arr = np.frombuffer(parts[-1].buffer, np.float32).reshape(SHAPE)
             big["plain_async"].append((clock() - t0) / 1e3)
+            t0 = clock()
+            parts = await fdealer.request(b"frame")
+            arr = np.frombuffer(parts[-1].buffer, np.float32).reshape(SHAPE)
+            big["plain_fd"].append((clock() - t0) / 1e3)
         assert float(pixels[::97, ::89].sum()) == checksum
     await cam.close()
     req.close(0)
     areq.close(0)
     adealer.close(0)
+    fdealer.close()
     sctx.term()
     actx.term()
 
@@ -226,6 +280,10 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
         out["frame"]["wire_acked_p50_us"] / out["frame"]["plain_p50_us"] - 1.0)
     out["frame"]["ratio_p50_vs_plain_async"] = (out["frame"]["wire_p50_us"]
                                                 / out["frame"]["plain_async_p50_us"])
+    out["frame"]["ratio_p50_vs_plain_fd"] = (out["frame"]["wire_p50_us"]
+                                             / out["frame"]["plain_fd_p50_us"])
+    out["frame"]["plain_fd_overhead_pct"] = 100.0 * (
+        out["frame"]["plain_fd_p50_us"] / out["frame"]["plain_p50_us"] - 1.0)
     out["frame"]["zero_copy_receive"] = zero_copy
     out["inproc"] = await _inproc_cpu(max(n_frames, 50) * 2)
     out["target"] = {"frame_overhead_max_pct": 100 * TARGET_OVERHEAD,
@@ -340,6 +398,10 @@ def main(argv: list[str] | None = None) -> int:
          ""),
         ("  plain asyncio DEALER/ROUTER", f"{f['plain_async_p50_us']:.0f}",
          f"{f['plain_async_MB_per_s']:.0f}", f"x{f['ratio_p50_vs_plain_async']:.2f} vs this"),
+        ("  plain FD-driven DEALER/ROUTER", f"{f['plain_fd_p50_us']:.0f}",
+         f"{f['plain_fd_MB_per_s']:.0f}",
+         f"x{f['ratio_p50_vs_plain_fd']:.2f} vs this; "
+         f"{f['plain_fd_overhead_pct']:+.1f} % vs plain"),
     ]
     for name, a, b, c in rows:
         print(f"{name:<32}{a:>10}{b:>10}  {c}")
