@@ -127,10 +127,8 @@ class ErrorInfo(BaseModel):
 
 
 def _check_uuid(value: str) -> str:
-    try:
-        uuid.UUID(value)
-    except ValueError as exc:
-        raise ValueError(f"id {value!r} is not a UUID") from exc
+    if not _is_uuid(value):
+        raise ValueError(f"id {value!r} is not a UUID")
     return value
 
 
@@ -252,6 +250,15 @@ def _frame_bytes(frame: zmq.Frame | bytes | memoryview) -> bytes:
     return frame.bytes if isinstance(frame, zmq.Frame) else bytes(frame)
 
 
+def _wire_array(array: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
+    """array_spec as the dict the header serializes to, without building the model."""
+    arr = np.ascontiguousarray(array)   # free when already C-contiguous: no copy
+    dt = arr.dtype
+    if dt.kind not in _ALLOWED_KINDS or dt.fields is not None:
+        raise ValueError(f"dtype {dt} cannot go on the wire")
+    return {"dtype": dt.str, "shape": arr.shape, "order": "C"}, arr
+
+
 def _buffer(frame: zmq.Frame | bytes | memoryview) -> memoryview:
     return frame.buffer if isinstance(frame, zmq.Frame) else memoryview(frame)
 
@@ -291,8 +298,7 @@ def _encode_reply(rid: str, result: Any, array: np.ndarray | None = None) -> lis
         header["result"] = result
     if array is None:
         return [_TAG, _to_json(header)]
-    spec, arr = array_spec(array)
-    header["array"] = {"dtype": spec.dtype, "shape": spec.shape, "order": "C"}
+    header["array"], arr = _wire_array(array)
     return [_TAG, _to_json(header), arr]
 
 
@@ -327,8 +333,7 @@ def encode_request(
         if token is not None:
             fields["token"] = token
         return rid, [_TAG, _to_json(fields)]
-    spec, arr = array_spec(array)
-    fields["array"] = {"dtype": spec.dtype, "shape": spec.shape, "order": "C"}
+    fields["array"], arr = _wire_array(array)
     if token is not None:
         fields["token"] = token
     return rid, [_TAG, _to_json(fields), arr]
@@ -416,24 +421,29 @@ def _guess_id(raw: bytes) -> str | None:
 # Plain ints and the backend's send/recv: pyzmq's IntFlag arithmetic and its sugar wrappers
 # cost a few µs per call, and the hot path makes a dozen such calls per request.
 _EVENTS, _POLLIN, _POLLOUT = int(zmq.EVENTS), int(zmq.POLLIN), int(zmq.POLLOUT)
-_NOBLOCK, _SNDMORE, _RCVMORE = int(zmq.NOBLOCK), int(zmq.SNDMORE), int(zmq.RCVMORE)
+_NOBLOCK, _SNDMORE = int(zmq.NOBLOCK), int(zmq.SNDMORE)
+_COPY_THRESHOLD = zmq.COPY_THRESHOLD
 _backend_send: Any = zmq.backend.Socket.send
 _backend_recv: Any = zmq.backend.Socket.recv
 _backend_get: Any = zmq.backend.Socket.get
 
 
 def _send_parts(sock: zmq.Socket[Any], parts: Sequence[Part]) -> None:
-    """Non-blocking multipart send; parts over pyzmq's copy threshold go without a copy."""
+    """Non-blocking multipart send; arrays, frames and large parts go without a copy."""
     last = len(parts) - 1
     for i, part in enumerate(parts):
-        _backend_send(sock, part, _NOBLOCK | _SNDMORE if i < last else _NOBLOCK, False, False)
+        # small bytes are copied anyway (pyzmq's copy threshold); saying so skips the check
+        copy = type(part) is bytes and len(part) < _COPY_THRESHOLD
+        _backend_send(sock, part, _NOBLOCK | _SNDMORE if i < last else _NOBLOCK, copy, False)
 
 
 def _recv_parts(sock: zmq.Socket[Any]) -> list[zmq.Frame]:
     """Non-blocking multipart receive as zmq.Frames (no copy); raises zmq.Again if empty."""
-    frames = [_backend_recv(sock, _NOBLOCK, False, False)]
-    while _backend_get(sock, _RCVMORE):
-        frames.append(_backend_recv(sock, _NOBLOCK, False, False))
+    frame = _backend_recv(sock, _NOBLOCK, False, False)
+    frames = [frame]
+    while frame.more:   # the frame knows; a RCVMORE getsockopt costs an enum lookup
+        frame = _backend_recv(sock, _NOBLOCK, False, False)
+        frames.append(frame)
     return frames
 
 
