@@ -498,7 +498,12 @@ Handler = Callable[[ServerRequest], Awaitable[Any]]
 class Command:
     """A handler, an optional guess of its wall duration (announced in the ack), and whether
     it is immediate: an immediate command (ping, status, …) answers at once with its final
-    reply, which doubles as the ack, saving one message per round trip."""
+    reply, which doubles as the ack, saving one message per round trip.
+
+    A handler's first step (up to its first suspension) runs in the server's receive
+    callback, outside any task, in a context of its own: `asyncio.current_task()` is None
+    there, so `asyncio.timeout()` and TaskGroup belong after a first `await`.
+    """
 
     handler: Handler
     eta_s: Callable[[ServerRequest], float | None] | None = None
@@ -703,11 +708,13 @@ class RequestServer:
                         f"{len(body)} frames after the envelope, expected 2 or 3 "
                         "([tag/version, JSON header, (payload)])")
             return
-        try:
-            parse_tag(body[0].buffer)
-        except ProtocolError as exc:
-            self._error(envelope, rid_guess(), exc.code, exc.message)
-            return
+        tag = body[0]
+        if len(tag) != len(_TAG) or tag.bytes != _TAG:   # the common case: one comparison
+            try:
+                parse_tag(tag.buffer)
+            except ProtocolError as exc:
+                self._error(envelope, rid_guess(), exc.code, exc.message)
+                return
         if len(body[1]) > self.max_header_bytes:
             self._error(envelope, None, TOO_LARGE,
                         f"header is {len(body[1])} bytes, limit {self.max_header_bytes}")
