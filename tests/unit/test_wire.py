@@ -553,3 +553,27 @@ async def test_send_at_the_high_water_mark_times_out(ctx: zmq.asyncio.Context) -
     assert all(not r.acked for r in results if isinstance(r, InstrumentTimeout))
     client.close()
     sink.close(0)
+
+
+async def test_senders_waiting_at_the_high_water_mark_go_out_when_room_appears(
+        ctx: zmq.asyncio.Context) -> None:
+    endpoint = f"inproc://wire-{uuid.uuid4()}"
+    sink = ctx.socket(zmq.ROUTER)
+    sink.setsockopt(zmq.RCVHWM, 1)
+    sink.bind(endpoint)
+    client = RequestClient(endpoint, name="cli", context=ctx, timeout_s=3, retries=0, hwm=1)
+    calls = [asyncio.create_task(client.request("echo", {"i": i})) for i in range(8)]
+    await asyncio.sleep(0.2)   # the queue is full: some senders are waiting for room
+    assert not any(c.done() for c in calls)
+
+    async def answer() -> None:   # now the peer reads and answers each request
+        for _ in range(8):
+            envelope, _tag, raw = await sink.recv_multipart()
+            req = RequestHeader.model_validate_json(raw)
+            await sink.send_multipart([envelope, *wire._encode_reply(req.id, req.args)])
+
+    await asyncio.wait_for(answer(), 5)
+    replies = await asyncio.wait_for(asyncio.gather(*calls), 5)
+    assert sorted(r.result["i"] for r in replies) == list(range(8))
+    client.close()
+    sink.close(0)
