@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import pathlib
 import shutil
 import subprocess
@@ -12,11 +11,11 @@ import sys
 import numpy as np
 import pytest
 from astropy.io import fits
-from scipy.special import erf
 
 from qacitsd.cli import main
 from qacitsd.estimator import differential_intensities, estimate_tiptilt, psf_flux
 from qacitsd.model import default_model_path, load_model, paper_ideal_model, save_model
+from tests.analytic import gaussian_pixels
 
 LOD = 9.0
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -34,15 +33,6 @@ def run(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [*_qacits(), *args], capture_output=True, text=True, timeout=120, cwd=REPO
     )
-
-
-def gaussian_pixels(shape: tuple[int, int], x0: float, y0: float, sigma: float) -> np.ndarray:
-    ny, nx = shape
-    ex = np.arange(nx + 1) - 0.5
-    ey = np.arange(ny + 1) - 0.5
-    gx = np.diff(0.5 * erf((ex - x0) / (math.sqrt(2) * sigma)))
-    gy = np.diff(0.5 * erf((ey - y0) / (math.sqrt(2) * sigma)))
-    return np.outer(gy, gx)
 
 
 @pytest.fixture()

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy.special import erf
 
 from qacitsd.estimator import (
     DifferentialIntensities,
@@ -17,6 +16,7 @@ from qacitsd.estimator import (
     region_weights,
 )
 from qacitsd.model import QacitsModel, ResponseModel, paper_ideal_model
+from tests.analytic import gaussian_pixels
 
 LOD = 9.0
 R_IN, R_OUT = 1.6 * LOD, 2.7 * LOD
@@ -30,16 +30,6 @@ FRACTIONAL_CENTRES = [
     (43.123, 40.9),
     (45.999, 38.001),
 ]
-
-
-def gaussian_pixels(shape: tuple[int, int], x0: float, y0: float, sigma: float) -> np.ndarray:
-    """A unit-flux Gaussian integrated exactly over each pixel (separable erf)."""
-    ny, nx = shape
-    ex = np.arange(nx + 1) - 0.5
-    ey = np.arange(ny + 1) - 0.5
-    gx = np.diff(0.5 * erf((ex - x0) / (math.sqrt(2) * sigma)))
-    gy = np.diff(0.5 * erf((ey - y0) / (math.sqrt(2) * sigma)))
-    return np.outer(gy, gx)
 
 
 # ---------------------------------------------------------------- exact areas

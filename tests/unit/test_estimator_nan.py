@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from scipy.special import erf
 
 from qacitsd.estimator import differential_intensities
+from tests.analytic import gaussian_pixels
 
 LOD = 8.0
 SHAPE = (64, 64)
@@ -21,16 +19,6 @@ fractions = st.floats(0.0, 1.0, allow_nan=False, exclude_max=True)
 SETTINGS = settings(
     max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True
 )
-
-
-def gaussian_pixels(x0: float, y0: float, sigma: float) -> np.ndarray:
-    """Unit-flux Gaussian integrated exactly over each pixel."""
-    ny, nx = SHAPE
-    ex = np.arange(nx + 1) - 0.5
-    ey = np.arange(ny + 1) - 0.5
-    gx = np.diff(0.5 * erf((ex - x0) / (math.sqrt(2) * sigma)))
-    gy = np.diff(0.5 * erf((ey - y0) / (math.sqrt(2) * sigma)))
-    return np.outer(gy, gx)
 
 
 def with_nans(image: np.ndarray, bad: list[tuple[int, int]]) -> np.ndarray:
@@ -101,7 +89,7 @@ def test_symmetric_psf_with_nans_gives_small_di(
     # 1e-5 of F for scattered pixels, growing with the area lost when NaNs cluster in the
     # core (measured ≈ 0.011 × bad fraction at worst; 1e-3 of F ≈ 0.01 λ/D_L).
     center = (31.0 + fx, 32.0 + fy)
-    image = gaussian_pixels(center[0], center[1], sigma_lod * LOD)
+    image = gaussian_pixels(SHAPE, center[0], center[1], sigma_lod * LOD)
     di = differential_intensities(with_nans(image, bad), center, LOD, 1.0)
     if di.flagged:
         return
@@ -114,7 +102,7 @@ def test_symmetric_psf_with_nans_gives_small_di(
 @given(bad=bad_sets, fx=fractions, fy=fractions)
 def test_mask_equals_nan(bad: list[tuple[int, int]], fx: float, fy: float) -> None:
     center = (31.0 + fx, 32.0 + fy)
-    image = gaussian_pixels(33.0, 31.0, 10.0)
+    image = gaussian_pixels(SHAPE, 33.0, 31.0, 10.0)
     mask = np.zeros(SHAPE, dtype=bool)
     rows, cols = zip(*bad, strict=True)
     mask[list(rows), list(cols)] = True
