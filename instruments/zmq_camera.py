@@ -14,9 +14,9 @@ from instruments.wire import (
     BAD_MESSAGE,
     DEFAULT_HWM,
     DEFAULT_MAX_MESSAGE_BYTES,
-    RequestClient,
     new_request_id,
 )
+from instruments.zmq_driver import ZmqDriver
 from qacitsd.logs import get_logger
 
 
@@ -32,7 +32,7 @@ def settings_from_result(result: dict[str, Any]) -> CameraSettings:
     )
 
 
-class ZmqCamera(Camera):
+class ZmqCamera(ZmqDriver, Camera):
     """A camera server reached over ZeroMQ; every call bounded by a timeout.
 
     configure/status/ping and expose (an exposure moves nothing) are re-sent under their own
@@ -40,11 +40,13 @@ class ZmqCamera(Camera):
     aborted and started afresh under a new id.
     """
 
+    kind = "camera"
+
     def __init__(
         self,
         endpoint: str,
         *,
-        name: str = "camera",
+        name: str | None = None,
         timeout_s: float = 5.0,
         retries: int = 2,
         expose_restarts: int = 1,
@@ -52,22 +54,11 @@ class ZmqCamera(Camera):
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         hwm: int = DEFAULT_HWM,
     ) -> None:
-        self.name = name
-        self.endpoint = endpoint
-        self.retries = retries
+        super().__init__(endpoint, name=name, timeout_s=timeout_s, retries=retries,
+                         context=context, max_message_bytes=max_message_bytes, hwm=hwm)
         self.expose_restarts = expose_restarts
-        self.client = RequestClient(endpoint, name=name, timeout_s=timeout_s, retries=retries,
-                                    context=context, max_message_bytes=max_message_bytes, hwm=hwm)
         self.settings: CameraSettings | None = None
-        self.log = get_logger("instruments.zmq_camera", driver=name, endpoint=endpoint)
-
-    async def ping(self) -> dict[str, Any]:
-        """Round trip `ping`."""
-        return dict((await self.client.request("ping")).result or {})
-
-    async def status(self) -> dict[str, Any]:
-        """The camera server's status dict."""
-        return dict((await self.client.request("status")).result or {})
+        self.log = get_logger("instruments.zmq_camera", driver=self.name, endpoint=endpoint)
 
     async def configure(
         self,
@@ -139,7 +130,3 @@ class ZmqCamera(Camera):
     async def abort(self) -> None:
         """Abort the exposure in flight (no-op if none)."""
         await self.client.request("abort")
-
-    async def close(self) -> None:
-        """Close the socket."""
-        self.client.close()

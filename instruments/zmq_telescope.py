@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Any
-
-import zmq.asyncio
-
 from instruments.errors import InstrumentTimeout, OffsetOutcomeUnknown
 from instruments.telescope import OffsetResult, Telescope
-from instruments.wire import DEFAULT_HWM, DEFAULT_MAX_MESSAGE_BYTES, RequestClient
+from instruments.zmq_driver import ZmqDriver
 
 
-class ZmqTelescope(Telescope):
+class ZmqTelescope(ZmqDriver, Telescope):
     """A telescope server reached over ZeroMQ; every call bounded by a timeout.
 
     status/position are re-sent freely.  A relative offset is re-sent only under its original
@@ -19,25 +15,7 @@ class ZmqTelescope(Telescope):
     If no answer comes at all, OffsetOutcomeUnknown says the move may or may not have happened.
     """
 
-    def __init__(
-        self,
-        endpoint: str,
-        *,
-        name: str = "telescope",
-        timeout_s: float = 5.0,
-        retries: int = 2,
-        context: zmq.asyncio.Context | None = None,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        hwm: int = DEFAULT_HWM,
-    ) -> None:
-        self.name = name
-        self.endpoint = endpoint
-        self.client = RequestClient(endpoint, name=name, timeout_s=timeout_s, retries=retries,
-                                    context=context, max_message_bytes=max_message_bytes, hwm=hwm)
-
-    async def ping(self) -> dict[str, Any]:
-        """Round trip `ping`."""
-        return dict((await self.client.request("ping")).result or {})
+    kind = "telescope"
 
     async def offset(self, dx_px: float, dy_px: float) -> OffsetResult:
         """Relative offset in detector pixels; returns once settled, applied exactly once."""
@@ -61,11 +39,3 @@ class ZmqTelescope(Telescope):
         """Accumulated commanded offset (x, y) px."""
         pos = (await self.client.request("position")).result["position_px"]
         return (float(pos[0]), float(pos[1]))
-
-    async def status(self) -> dict[str, Any]:
-        """The telescope server's status dict."""
-        return dict((await self.client.request("status")).result or {})
-
-    async def close(self) -> None:
-        """Close the socket."""
-        self.client.close()
