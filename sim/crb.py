@@ -178,22 +178,42 @@ def optics_crb(
 def main(argv: Sequence[str] | None = None) -> int:
     """`python -m sim.crb`: print the photon-noise bound on tip-tilt for a frame's settings."""
     p = argparse.ArgumentParser(prog="python -m sim.crb", description=main.__doc__)
-    p.add_argument("--lp-mag", type=float, default=5.2)
-    p.add_argument("--throughput", type=float, default=0.3)
+    p.add_argument("--scenario", metavar="NAME",
+                   help="take the star magnitude, Strehl and vortex from this scenario and the "
+                        "sky, read noise and throughput from config/sim.toml (flags override)")
+    p.add_argument("--lp-mag", type=float, help="L′ magnitude (default 5.2)")
+    p.add_argument("--throughput", type=float, help="end-to-end throughput (default 0.3)")
     p.add_argument("--itime", type=float, default=0.5, help="s per coadd")
     p.add_argument("--coadds", type=int, default=50)
-    p.add_argument("--sky", type=float, default=3.0e4, help="e-/s/px")
-    p.add_argument("--read-noise", type=float, default=80.0, help="e- per coadd")
+    p.add_argument("--sky", type=float, help="e-/s/px (default 3e4)")
+    p.add_argument("--read-noise", type=float, help="e- per coadd (default 80)")
     p.add_argument("--tt", type=float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"),
                    help="tip-tilt (λ/D_L) at which to evaluate the bound")
     p.add_argument("--pupil-px", type=int, default=128)
     p.add_argument("--patch-px", type=int, default=64)
-    p.add_argument("--vortex", default="scalar+2", choices=["scalar+2", "scalar-2", "vector"])
+    p.add_argument("--vortex", choices=["scalar+2", "scalar-2", "vector"],
+                   help="vortex model (default scalar+2)")
     p.add_argument("--ao-screens", type=int, default=0, help="AO realisations (0: none)")
-    p.add_argument("--strehl", type=float, default=0.87)
+    p.add_argument("--strehl", type=float, help="AO Strehl at L′ (default 0.87)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
+    defaults: dict[str, Any] = {"lp_mag": 5.2, "throughput": 0.3, "sky": 3.0e4,
+                                "read_noise": 80.0, "vortex": "scalar+2", "strehl": 0.87}
+    if a.scenario:
+        from sim.config import ConfigError, load_scenario, load_sim_config
+
+        try:
+            cfg, sc = load_sim_config(), load_scenario(a.scenario)
+        except ConfigError as exc:
+            sys.stderr.write(f"qacits-sim crb: {exc}\n")
+            return 2
+        defaults.update(lp_mag=sc.target.lp_mag, strehl=sc.disturbances.ao_strehl,
+                        vortex=sc.vortex.kind, sky=cfg.detector.sky_e_per_s_px,
+                        read_noise=cfg.detector.read_noise_e, throughput=cfg.detector.throughput)
+    for key, value in defaults.items():
+        if getattr(a, key) is None:
+            setattr(a, key, value)
 
     from sim.disturbances import AOResiduals
     from sim.optics import KeckVortexOptics, OpticsConfig, OpticsSampling
