@@ -13,6 +13,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from sim.detector import DetectorConfig
+from sim.units import lod_mas
 
 __all__ = [
     "Aberrations",
@@ -193,9 +194,8 @@ class SimConfig(_Strict):
     @property
     def lod_px(self) -> float:
         """λ/D_L in detector pixels, derived from config (never a literal)."""
-        lod_rad = self.instrument.wavelength_m / self.lyot_diameter_m
-        lod_mas = lod_rad * 180.0 / 3.141592653589793 * 3600e3
-        return lod_mas / self.instrument.pixel_scale_mas
+        return (lod_mas(self.instrument.wavelength_m, self.lyot_diameter_m)
+                / self.instrument.pixel_scale_mas)
 
     def profile(self, name: str | None = None) -> Profile:
         """The named profile (default: default_profile); KeyError lists the known ones."""

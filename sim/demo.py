@@ -14,7 +14,6 @@ import argparse
 import asyncio
 import json
 import math
-import os
 import subprocess
 import sys
 import tempfile
@@ -147,7 +146,8 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
         star_local = _star_in_frame(psf_img, guess)
         psf_dn = psf_flux(psf_img, star_local, lod_px, radius_lod=model.psf_radius_lod,
                           sky_annulus_lod=model.psf_sky_annulus_lod)
-        psf_rate = psf_dn / psf.exptime_s          # DN/s per coadd-summed second
+        # A rate, so frames of any ITIME × COADDS can be normalised (DESIGN.md, units).
+        psf_rate = psf_dn / psf.exptime_s
         star_full = psf.to_full_frame(*star_local)
         psf_path = _save(psf, out / "psf.fits", "psf")
         psf_sky_path = _save(psf_sky, out / "psf-sky.fits", "sky")
@@ -225,8 +225,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
            "--sky", str(sky_path), "--json"]
     say("")
     say("  offline: qacits estimate " + " ".join(cmd[4:]))
-    done = subprocess.run(cmd, capture_output=True, text=True, check=False,
-                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
     say("  " + (done.stdout.strip() or done.stderr.strip()))
     summary["offline_estimate"] = json.loads(done.stdout) if done.returncode == 0 else None
     return summary

@@ -12,10 +12,10 @@ from scipy import fft as sp_fft
 from scipy.optimize import brentq
 
 from qacitsd.logs import get_logger
+from sim.units import MAS_PER_RAD, lod_mas
 
 VortexKind = Literal["scalar+2", "scalar-2", "vector"]
 
-MAS_PER_RAD = 180.0 / math.pi * 3600.0e3
 
 # Zernike names → Noll index (hcipy's noll_to_zernike: m > 0 is the cos term, m < 0 the sin term).
 ZERNIKE_NOLL: dict[str, int] = {
@@ -286,7 +286,7 @@ class KeckVortexOptics:
     @property
     def lod_mas(self) -> float:
         """λ/D_L in milliarcseconds."""
-        return self.lod_rad * MAS_PER_RAD
+        return lod_mas(self.config.wavelength_m, self.lyot_diameter_m)
 
     @property
     def lod_px(self) -> float:

@@ -21,7 +21,6 @@ __all__ = ["CameraSettings", "Exposure", "World"]
 
 KECK_LATITUDE_DEG = 19.8260
 KECK_LONGITUDE_DEG = -155.4747
-MAS_PER_RAD = 180.0 / math.pi * 3600.0e3
 
 
 @dataclass
