@@ -8,7 +8,9 @@ the handler answers without suspending, and sent first when it suspends, as a re
 does: both are measured), through a plain pyzmq REP socket and a plain asyncio ROUTER.  The
 client measures, in the same run and interleaved in rounds, the project's path end to end
 (ZmqCamera.ping / ZmqCamera.expose → Frame with a numpy array) and plain REQ/REP
-(recv(copy=False) + np.frombuffer).  Prints a table and writes JSON.
+(recv(copy=False) + np.frombuffer): blocking, from zmq.asyncio, and in an executor thread.
+The target is judged against the blocking REQ/REP, the fastest of them.  Prints a table and
+writes JSON.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -168,6 +171,19 @@ class _FdDealer:
 
 
 
+def _executor_socket(ctx: zmq.Context[Any], endpoint: str) -> zmq.Socket[Any]:
+    sock = ctx.socket(zmq.REQ)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(endpoint)
+    return sock
+
+
+def _blocking_frame(sock: zmq.Socket[Any]) -> np.ndarray:
+    sock.send(b"frame")
+    msg = sock.recv(copy=False)
+    return np.frombuffer(msg.buffer, np.float32).reshape(SHAPE)
+
+
 def _pct(samples: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(samples), q))
 
@@ -187,6 +203,14 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
     areq = actx.socket(zmq.REQ)
     areq.setsockopt(zmq.LINGER, 0)
     areq.connect(endpoints["plain"])
+    # plain pyzmq REQ/REP as an asyncio program would call it: pyzmq's own zmq.asyncio REQ,
+    # and a blocking REQ in a one-thread executor, both against the same REP server thread
+    areq_frames = actx.socket(zmq.REQ)
+    areq_frames.setsockopt(zmq.LINGER, 0)
+    areq_frames.connect(endpoints["plain"])
+    pool = ThreadPoolExecutor(max_workers=1)
+    ereq = pool.submit(_executor_socket, sctx, endpoints["plain"]).result()
+    loop = asyncio.get_running_loop()
     adealer = actx.socket(zmq.DEALER)
     adealer.setsockopt(zmq.LINGER, 0)
     adealer.connect(endpoints["raw"])
@@ -194,7 +218,7 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
 
     small: dict[str, list[float]] = {"wire": [], "plain": [], "plain_async": []}
     big: dict[str, list[float]] = {"wire": [], "wire_acked": [], "plain": [], "plain_async": [],
-                                   "plain_fd": []}
+                                   "plain_fd": [], "plain_asyncio_req": [], "plain_executor": []}
     checksum = float(_frame()[::97, ::89].sum())
     zero_copy = True
     clock = time.perf_counter_ns
@@ -249,10 +273,22 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
             parts = await fdealer.request(b"frame")
             arr = np.frombuffer(parts[-1].buffer, np.float32).reshape(SHAPE)
             big["plain_fd"].append((clock() - t0) / 1e3)
+            t0 = clock()
+            await areq_frames.send(b"frame")
+            amsg = await areq_frames.recv(copy=False)
+            arr = np.frombuffer(amsg.buffer, np.float32).reshape(SHAPE)
+            big["plain_asyncio_req"].append((clock() - t0) / 1e3)
+            assert float(arr[::97, ::89].sum()) == checksum
+            t0 = clock()
+            arr = await loop.run_in_executor(pool, _blocking_frame, ereq)
+            big["plain_executor"].append((clock() - t0) / 1e3)
         assert float(pixels[::97, ::89].sum()) == checksum
     await cam.close()
+    pool.submit(ereq.close, 0).result()
+    pool.shutdown()
     req.close(0)
     areq.close(0)
+    areq_frames.close(0)
     adealer.close(0)
     fdealer.close()
     sctx.term()
@@ -284,6 +320,16 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
                                              / out["frame"]["plain_fd_p50_us"])
     out["frame"]["plain_fd_overhead_pct"] = 100.0 * (
         out["frame"]["plain_fd_p50_us"] / out["frame"]["plain_p50_us"] - 1.0)
+    f = out["frame"]
+    f["ratio_p50_vs_plain_asyncio_req"] = f["wire_p50_us"] / f["plain_asyncio_req_p50_us"]
+    f["ratio_p50_vs_plain_executor"] = f["wire_p50_us"] / f["plain_executor_p50_us"]
+    # where the time over sync REQ/REP goes: an asyncio client (pyzmq's zmq.asyncio REQ against
+    # the same REP thread), an asyncio server (the FD-driven pair, no protocol), the protocol
+    f["breakdown_pct"] = {
+        "asyncio_client": 100.0 * (f["plain_asyncio_req_p50_us"] / f["plain_p50_us"] - 1.0),
+        "asyncio_both_ends_no_protocol": f["plain_fd_overhead_pct"],
+        "protocol_over_fd_pair": 100.0 * (f["ratio_p50_vs_plain_fd"] - 1.0),
+    }
     out["frame"]["zero_copy_receive"] = zero_copy
     out["inproc"] = await _inproc_cpu(max(n_frames, 50) * 2)
     out["target"] = {"frame_overhead_max_pct": 100 * TARGET_OVERHEAD,
@@ -402,6 +448,12 @@ def main(argv: list[str] | None = None) -> int:
          f"{f['plain_fd_MB_per_s']:.0f}",
          f"x{f['ratio_p50_vs_plain_fd']:.2f} vs this; "
          f"{f['plain_fd_overhead_pct']:+.1f} % vs plain"),
+        ("  plain zmq.asyncio REQ -> REP", f"{f['plain_asyncio_req_p50_us']:.0f}",
+         f"{f['plain_asyncio_req_MB_per_s']:.0f}",
+         f"x{f['ratio_p50_vs_plain_asyncio_req']:.2f} vs this"),
+        ("  plain REQ/REP in an executor", f"{f['plain_executor_p50_us']:.0f}",
+         f"{f['plain_executor_MB_per_s']:.0f}",
+         f"x{f['ratio_p50_vs_plain_executor']:.2f} vs this"),
     ]
     for name, a, b, c in rows:
         print(f"{name:<32}{a:>10}{b:>10}  {c}")
@@ -409,6 +461,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"protocol CPU per frame request, both ends in-process (inproc://): "
           f"{ip['wire_cpu_us_per_frame']:.0f} µs vs {ip['plain_async_cpu_us_per_frame']:.0f} µs "
           "plain asyncio")
+    b = f["breakdown_pct"]
+    print(f"over sync REQ/REP: asyncio client {b['asyncio_client']:+.1f} %, asyncio at both ends "
+          f"without protocol {b['asyncio_both_ends_no_protocol']:+.1f} %, protocol on top of "
+          f"that {b['protocol_over_fd_pair']:+.1f} %")
     print(f"zero-copy receive: {f['zero_copy_receive']}; target (≤ +20 % on the frame path): "
           f"{'met' if results['target']['met'] else 'NOT met'}")
     out = Path(args.out)

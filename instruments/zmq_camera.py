@@ -119,7 +119,8 @@ class ZmqCamera(ZmqDriver, Camera):
             origin_px=(int(result["origin_px"][0]), int(result["origin_px"][1])),
             itime_s=float(result["itime_s"]),
             coadds=int(result["coadds"]),
-            header=dict(result.get("header") or {}),
+            # the decoded dict is this reply's own: no copy needed
+            header=header if isinstance(header := result.get("header"), dict) else {},
             start_s=float(result.get("start_s", 0.0)),
             start_utc=datetime.fromisoformat(start_utc) if start_utc else None,
             duration_s=None if result.get("duration_s") is None else float(result["duration_s"]),

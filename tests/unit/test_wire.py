@@ -85,6 +85,18 @@ def test_request_header_rejects_bad_id_and_extra_keys() -> None:
         RequestHeader.model_validate({"id": str(uuid.uuid4()), "command": "ping", "x": 1})
 
 
+def test_request_id_is_canonical_uuid_text_in_either_case() -> None:
+    rid = str(uuid.uuid4())
+    assert RequestHeader(id=rid, command="ping").id == rid
+    assert RequestHeader(id=rid.upper(), command="ping").id == rid.upper()
+    for other in (rid.replace("-", ""), "{" + rid + "}", "urn:uuid:" + rid, rid + "\n",
+                  " " + rid):
+        with pytest.raises(ValueError, match="id"):
+            RequestHeader(id=other, command="ping")
+        with pytest.raises(ValueError, match="id"):
+            wire.encode_request("ping", request_id=other)
+
+
 def test_event_round_trip() -> None:
     frames = wire.encode_event("qacits.estimate.", {"tt_lod": [0.1, -0.2]}, seq=3,
                                array=np.ones(3, np.float64))
