@@ -9,7 +9,9 @@ does: both are measured), through a plain pyzmq REP socket and a plain asyncio R
 client measures, in the same run and interleaved in rounds, the project's path end to end
 (ZmqCamera.ping / ZmqCamera.expose → Frame with a numpy array) and plain REQ/REP
 (recv(copy=False) + np.frombuffer): blocking, from zmq.asyncio, and in an executor thread.
-The target is judged against the blocking REQ/REP, the fastest of them.  Prints a table and
+The target is judged against the blocking REQ/REP, the fastest of them.  For scale it also
+times the least a validated protocol must do on the bare pair (validate and encode one header
+per side, build the Frame) with none of the request memory, timers or retries.  Prints a table and
 writes JSON.
 """
 
@@ -30,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pydantic_core
 import zmq
 import zmq.asyncio
 
@@ -37,7 +40,18 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from instruments.wire import Command, RequestServer, Result, ServerRequest  # noqa: E402
+from instruments.frame import Frame  # noqa: E402
+from instruments.wire import (  # noqa: E402
+    Command,
+    ReplyHeader,
+    RequestHeader,
+    RequestServer,
+    Result,
+    ServerRequest,
+    decode_server_message,
+    new_request_id,
+    tag_frame,
+)
 from instruments.zmq_camera import ZmqCamera  # noqa: E402
 
 SHAPE = (1024, 1024)
@@ -119,12 +133,32 @@ async def _serve() -> None:
             fd_router.send_multipart([msg[0], b"QACITS/1", b"{}", frame], zmq.NOBLOCK,
                                      copy=False)
 
+    # the least a validated protocol must do, on the same bare ROUTER: validate the request
+    # header, encode a reply header with the frame's metadata; no request memory, no tasks
+    lean_router = zmq.Socket(sync_ctx, zmq.ROUTER)
+    lean_router.setsockopt(zmq.LINGER, 0)
+    lean_router.bind("tcp://127.0.0.1:*")
+    spec = {"dtype": frame.dtype.str, "shape": frame.shape, "order": "C"}
+
+    def lean_loop() -> None:
+        while lean_router.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+            msg = lean_router.recv_multipart(zmq.NOBLOCK, copy=False)
+            req = RequestHeader.model_validate_json(msg[2].bytes)
+            header = pydantic_core.to_json({"kind": "reply", "id": req.id, "ok": True,
+                                            "result": meta, "array": spec})
+            lean_router.send_multipart([msg[0], tag_frame(), header, frame], zmq.NOBLOCK,
+                                       copy=False)
+
     loop = asyncio.get_running_loop()
     loop.add_reader(fd_router.getsockopt(zmq.FD), fd_loop)
+    loop.add_reader(lean_router.getsockopt(zmq.FD), lean_loop)
     loop.call_soon(fd_loop)
+    loop.call_soon(lean_loop)
     sys.stdout.write(json.dumps({"wire": server.endpoint, "plain": rep_ep[0],
                                  "raw": raw.getsockopt_string(zmq.LAST_ENDPOINT),
-                                 "fd": fd_router.getsockopt_string(zmq.LAST_ENDPOINT)}) + "\n")
+                                 "fd": fd_router.getsockopt_string(zmq.LAST_ENDPOINT),
+                                 "lean": lean_router.getsockopt_string(zmq.LAST_ENDPOINT)})
+                     + "\n")
     sys.stdout.flush()
     raw_task = asyncio.create_task(raw_loop())
     task = asyncio.create_task(server.serve())
@@ -132,7 +166,9 @@ async def _serve() -> None:
     task.cancel()
     raw_task.cancel()
     loop.remove_reader(fd_router.getsockopt(zmq.FD))
+    loop.remove_reader(lean_router.getsockopt(zmq.FD))
     fd_router.close(0)
+    lean_router.close(0)
     raw.close(0)
     await server.close()
     ctx.term()
@@ -159,7 +195,10 @@ class _FdDealer:
             self.waiter.set_result(None)
 
     async def request(self, payload: bytes) -> list[zmq.Frame]:
-        self.sock.send(payload, zmq.NOBLOCK)
+        return await self.request_parts([payload])
+
+    async def request_parts(self, parts: list[bytes]) -> list[zmq.Frame]:
+        self.sock.send_multipart(parts, zmq.NOBLOCK)
         while not self.sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
             self.waiter = self.loop.create_future()
             await self.waiter
@@ -168,6 +207,22 @@ class _FdDealer:
     def close(self) -> None:
         self.loop.remove_reader(self.fd)
         self.sock.close(0)
+
+    async def lean_expose(self) -> Frame:
+        """The least a validated client must do: a request id and header, the reply header
+        validated, the Frame built; no timers, retries or request bookkeeping."""
+        rid = new_request_id()
+        parts = await self.request_parts([tag_frame(), pydantic_core.to_json(
+            {"kind": "request", "id": rid, "command": "expose", "args": {}})])
+        header, pixels = decode_server_message(parts)
+        assert isinstance(header, ReplyHeader) and pixels is not None
+        r = header.result
+        return Frame(pixels=pixels, origin_px=(int(r["origin_px"][0]), int(r["origin_px"][1])),
+                     itime_s=float(r["itime_s"]), coadds=int(r["coadds"]), header=r["header"],
+                     start_s=float(r["start_s"]),
+                     start_utc=datetime.fromisoformat(r["start_utc"]),
+                     duration_s=float(r["duration_s"]), sampmode=int(r["sampmode"]),
+                     request_id=rid)
 
 
 
@@ -215,10 +270,12 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
     adealer.setsockopt(zmq.LINGER, 0)
     adealer.connect(endpoints["raw"])
     fdealer = _FdDealer(sctx, endpoints["fd"])
+    ldealer = _FdDealer(sctx, endpoints["lean"])
 
     small: dict[str, list[float]] = {"wire": [], "plain": [], "plain_async": []}
     big: dict[str, list[float]] = {"wire": [], "wire_acked": [], "plain": [], "plain_async": [],
-                                   "plain_fd": [], "plain_asyncio_req": [], "plain_executor": []}
+                                   "plain_fd": [], "plain_asyncio_req": [], "plain_executor": [],
+                                   "lean": []}
     checksum = float(_frame()[::97, ::89].sum())
     zero_copy = True
     clock = time.perf_counter_ns
@@ -282,6 +339,10 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
             t0 = clock()
             arr = await loop.run_in_executor(pool, _blocking_frame, ereq)
             big["plain_executor"].append((clock() - t0) / 1e3)
+            t0 = clock()
+            lean = await ldealer.lean_expose()
+            big["lean"].append((clock() - t0) / 1e3)
+            zero_copy &= _is_zero_copy(lean.pixels)
         assert float(pixels[::97, ::89].sum()) == checksum
     await cam.close()
     pool.submit(ereq.close, 0).result()
@@ -291,6 +352,7 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
     areq_frames.close(0)
     adealer.close(0)
     fdealer.close()
+    ldealer.close()
     sctx.term()
     actx.term()
 
@@ -329,6 +391,7 @@ async def _measure(endpoints: dict[str, str], n_small: int, n_frames: int,
         "asyncio_client": 100.0 * (f["plain_asyncio_req_p50_us"] / f["plain_p50_us"] - 1.0),
         "asyncio_both_ends_no_protocol": f["plain_fd_overhead_pct"],
         "protocol_over_fd_pair": 100.0 * (f["ratio_p50_vs_plain_fd"] - 1.0),
+        "lean_validated_over_sync": 100.0 * (f["lean_p50_us"] / f["plain_p50_us"] - 1.0),
     }
     out["frame"]["zero_copy_receive"] = zero_copy
     out["inproc"] = await _inproc_cpu(max(n_frames, 50) * 2)
@@ -454,6 +517,8 @@ def main(argv: list[str] | None = None) -> int:
         ("  plain REQ/REP in an executor", f"{f['plain_executor_p50_us']:.0f}",
          f"{f['plain_executor_MB_per_s']:.0f}",
          f"x{f['ratio_p50_vs_plain_executor']:.2f} vs this"),
+        ("  least validated protocol", f"{f['lean_p50_us']:.0f}", f"{f['lean_MB_per_s']:.0f}",
+         f"{f['breakdown_pct']['lean_validated_over_sync']:+.1f} % vs plain"),
     ]
     for name, a, b, c in rows:
         print(f"{name:<32}{a:>10}{b:>10}  {c}")
