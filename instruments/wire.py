@@ -126,8 +126,8 @@ class ErrorInfo(BaseModel):
 
 
 # A request id is a UUID in its canonical text form (8-4-4-4-12 hex digits, either case).
-# Checked by pydantic's Rust regex: a Python validator here cost ≈ 20 µs per request on the
-# frame path (measured with cold caches after a 4 MiB transfer).
+# Checked by pydantic's Rust regex rather than a Python validator: 3.7 instead of 4.4 µs per
+# request header warm, 18 instead of 22 µs right after a cache flush.
 UUID_PATTERN = (r"^[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}"
                 r"-[0-9a-fA-F]{12}$")
 
@@ -642,8 +642,8 @@ class RequestServer:
         self._draining = True
         try:
             for _ in range(_BATCH):
-                # receive first and let an empty queue raise: an EVENTS query before each
-                # receive put ≈ 20 µs in front of every request on the frame path
+                # receive first and let an empty queue raise: no EVENTS query in front of the
+                # receive (it processes the same pending commands the receive would)
                 try:
                     frames = _recv_parts(self._sock)
                 except zmq.Again:
