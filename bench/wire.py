@@ -52,7 +52,7 @@ from instruments.wire import (  # noqa: E402
     new_request_id,
     tag_frame,
 )
-from instruments.zmq_camera import ZmqCamera  # noqa: E402
+from instruments.zmq_camera import ZmqCamera, frame_from_reply  # noqa: E402
 
 SHAPE = (1024, 1024)
 TARGET_OVERHEAD = 0.20
@@ -215,14 +215,8 @@ class _FdDealer:
         parts = await self.request_parts([tag_frame(), pydantic_core.to_json(
             {"kind": "request", "id": rid, "command": "expose", "args": {}})])
         header, pixels = decode_server_message(parts)
-        assert isinstance(header, ReplyHeader) and pixels is not None
-        r = header.result
-        return Frame(pixels=pixels, origin_px=(int(r["origin_px"][0]), int(r["origin_px"][1])),
-                     itime_s=float(r["itime_s"]), coadds=int(r["coadds"]), header=r["header"],
-                     start_s=float(r["start_s"]),
-                     start_utc=datetime.fromisoformat(r["start_utc"]),
-                     duration_s=float(r["duration_s"]), sampmode=int(r["sampmode"]),
-                     request_id=rid)
+        assert isinstance(header, ReplyHeader)
+        return frame_from_reply(rid, header.result, pixels, source="lean")
 
 
 

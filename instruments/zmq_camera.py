@@ -32,6 +32,27 @@ def settings_from_result(result: dict[str, Any]) -> CameraSettings:
     )
 
 
+def frame_from_reply(rid: str, result: dict[str, Any], pixels: Any, *, source: str) -> Frame:
+    """The Frame of an `expose` reply: its result fields and its payload (kept as a view)."""
+    if pixels is None:
+        raise ProtocolError(BAD_MESSAGE, f"{source}: expose reply carried no pixels",
+                            request_id=rid)
+    start_utc = result.get("start_utc")
+    return Frame(
+        pixels=pixels,
+        origin_px=(int(result["origin_px"][0]), int(result["origin_px"][1])),
+        itime_s=float(result["itime_s"]),
+        coadds=int(result["coadds"]),
+        # the decoded dict is this reply's own: no copy needed
+        header=header if isinstance(header := result.get("header"), dict) else {},
+        start_s=float(result.get("start_s", 0.0)),
+        start_utc=datetime.fromisoformat(start_utc) if start_utc else None,
+        duration_s=None if result.get("duration_s") is None else float(result["duration_s"]),
+        sampmode=None if result.get("sampmode") is None else int(result["sampmode"]),
+        request_id=rid,
+    )
+
+
 class ZmqCamera(ZmqDriver, Camera):
     """A camera server reached over ZeroMQ; every call bounded by a timeout.
 
@@ -110,23 +131,7 @@ class ZmqCamera(ZmqDriver, Camera):
             return self._frame(reply.id, reply.result, reply.array)
 
     def _frame(self, rid: str, result: dict[str, Any], pixels: Any) -> Frame:
-        if pixels is None:
-            raise ProtocolError(BAD_MESSAGE, f"{self.name}: expose reply carried no pixels",
-                                request_id=rid)
-        start_utc = result.get("start_utc")
-        return Frame(
-            pixels=pixels,
-            origin_px=(int(result["origin_px"][0]), int(result["origin_px"][1])),
-            itime_s=float(result["itime_s"]),
-            coadds=int(result["coadds"]),
-            # the decoded dict is this reply's own: no copy needed
-            header=header if isinstance(header := result.get("header"), dict) else {},
-            start_s=float(result.get("start_s", 0.0)),
-            start_utc=datetime.fromisoformat(start_utc) if start_utc else None,
-            duration_s=None if result.get("duration_s") is None else float(result["duration_s"]),
-            sampmode=None if result.get("sampmode") is None else int(result["sampmode"]),
-            request_id=rid,
-        )
+        return frame_from_reply(rid, result, pixels, source=self.name)
 
     async def abort(self) -> None:
         """Abort the exposure in flight (no-op if none)."""
