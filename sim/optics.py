@@ -381,11 +381,7 @@ class KeckVortexOptics:
         key = (patch_px, float(center_px[0]), float(center_px[1]), lam)
         cached = self._mft_cache.get(key)
         if cached is None:
-            pix_rad = self.plate.pixel_rad
-            ax = _mft_matrix(self._coords_m[self._cols], patch_px, center_px[0], pix_rad, lam)
-            ay = _mft_matrix(self._coords_m[self._rows], patch_px, center_px[1], pix_rad, lam)
-            dtype = np.complex64 if self.config.sampling.single_precision else np.complex128
-            cached = (ay.astype(dtype), np.ascontiguousarray(ax.T).astype(dtype))
+            cached = self._detector_mft_uncached(patch_px, center_px, lam)
             if len(self._mft_cache) > 16:
                 self._mft_cache.clear()
             self._mft_cache[key] = cached
@@ -576,8 +572,9 @@ class KeckVortexOptics:
             mu = np.exp(-0.5 * var[None] * (k * k)[:, None, None])
             resid = self._complex_exp(screens[start:stop] * k[:, None, None])
             pupil = np.concatenate([base * mu, base * (resid - mu)])
-            lam2 = np.concatenate([lams[start:stop], lams[start:stop]])
-            ay, axt = self._mft_stack(n_pix, center, lam2)
+            ay, axt = self._mft_stack(n_pix, center, lams[start:stop])
+            if ay.shape[0] > 1:   # one pair per wavelength serves both halves of `pupil`
+                ay, axt = np.concatenate([ay, ay]), np.concatenate([axt, axt])
             weight = scale_int[start:stop, None, None]
             b = stop - start
             fields = self._to_detector(pupil, coronagraph, ay, axt)

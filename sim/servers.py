@@ -21,12 +21,11 @@ from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import numpy as np
-import pydantic_core
 import zmq
 import zmq.asyncio
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
-from instruments.wire import BUSY, UUID_PATTERN, new_request_id, validation_summary
+from instruments.wire import BUSY, UUID_PATTERN, new_request_id
 from instruments.zmq_curve import CurveError, load_keypair, start_authenticator
 from instruments.zmq_server import Command, CommandError, RequestServer, Result, ServerRequest
 from qacitsd.runtime.logs import configure_logging, get_logger
@@ -34,7 +33,6 @@ from qacitsd.runtime.sdnotify import Notifier, watchdog_pings
 from sim.clock import VirtualClock
 from sim.config import (
     Scenario,
-    ScenarioChange,
     SimConfig,
     default_scenarios_dir,
     parse_change,
@@ -143,19 +141,6 @@ A = TypeVar("A", bound=_Args)
 
 def _parse(model: type[A], req: ServerRequest) -> A:
     return model.model_validate(req.args)
-
-
-def _strict_change(change: dict[str, Any]) -> None:
-    """Refuse a scenario change whose values are of the wrong JSON type (true, "1.5", …).
-
-    sim.config validates changes leniently (as TOML would be); the wire is strict.  JSON mode
-    so that a JSON array is a pair, as it is on the wire.
-    """
-    raw = pydantic_core.to_json(change, inf_nan_mode="constants")
-    try:
-        ScenarioChange.model_validate_json(raw, strict=True)
-    except ValidationError as exc:
-        raise ValueError(f"change: {validation_summary(exc)}") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -494,8 +479,7 @@ class Observatory:
         # everything is validated before anything changes: a bad change loads nothing
         scenario = load_scenario(self.scenario_path(a.load)) if a.load is not None else None
         if a.change is not None:
-            parse_change(a.change)      # unknown keys and ranges, named (sim.config)
-            _strict_change(a.change)    # and the wire's strict types
+            parse_change(a.change)   # unknown keys, strict types and ranges, named (sim.config)
         if scenario is not None:
             if self._loading:   # one World in the making at a time: memory stays bounded
                 raise CommandError(BUSY, "a scenario load is in progress; retry when it ends")
@@ -573,15 +557,10 @@ def _render(world: World, t0: float, settings: Any, cancel: threading.Event,
         raise
 
 
-def _prepare(world: World) -> None:
-    """Build the World's caches (optics, halo, sky) before any request needs them."""
-    world.prepare()
-
-
 def _new_world(sim_config: SimConfig, scenario: Scenario, profile: str) -> World:
     """A World for a freshly loaded scenario, its caches built."""
     world = World(sim_config, scenario, profile=profile)
-    _prepare(world)
+    world.prepare()
     return world
 
 
@@ -632,7 +611,7 @@ async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scena
     """Bind the three servers, print the ready line, serve until SIGTERM/SIGINT."""
     obs = Observatory(sim_config, scenario, profile=args.profile, time_scale=args.time_scale,
                       scenario_files=scenario_files)
-    _prepare(obs.world)   # "ready" means ready to expose at once
+    obs.world.prepare()   # "ready" means ready to expose at once
     limits = sim_config.limits
     endpoints = {
         "camera": args.camera_endpoint or sim_config.endpoints.camera,

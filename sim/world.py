@@ -244,12 +244,12 @@ class World:
         """Build the optics, detector, far halo and AO model now (the first frame costs ≈ 3 s).
 
         A server can call this before it reports ready, so no request waits for the caches.
+        (The sky is computed afresh each frame: there is nothing of it to build.)
         """
         _ = self.optics, self.detector
         if self.ao_enabled:
             self.renderer.ao.phase_variance_map()
         self.renderer.far_halo(self.ao_enabled)
-        self.sky_rate(self.settings)
 
     # ------------------------------------------------------------------ rendering
     def render_rate(self, t_start_s: float, settings: CameraSetup | None = None, *,
