@@ -23,6 +23,11 @@ _H_CGS = 6.62607015e-27  # erg s
 # Above this many Poisson draws a frame's near-saturation pixels are summed over their coadds
 # in closed form (Detector._sum_of_clipped_coadds) instead of coadd by coadd.
 _MAX_PER_COADD_DRAWS = 20_000_000
+# A linear pixel collecting at least this many e⁻ over a frame reads one normal draw of the
+# Poisson charge's and the read noise's summed mean and variance: its skewness is then below
+# 1/√10⁴ = 0.01, and its law within 10⁻³ of the Poisson's at every quantile (the read noise
+# narrows that further).  Fewer e⁻ (dead pixels, the shortest frames) are drawn from Poisson.
+_NORMAL_MIN_E = 1.0e4
 _C_CGS = 2.99792458e10  # cm / s
 
 
@@ -118,12 +123,13 @@ class Detector:
     + dark + hot-pixel current), the charge is converted to DN (gain) and bent by the
     non-linearity f(x) = x - δ·sat·((x - x_lin)/(sat - x_lin))² above x_lin, clipped at
     saturation_dn; read noise (read_noise_e / sqrt(read pairs)) is added per coadd; coadds are
-    summed (NIRC2 returns the sum). Fast path: for pixels whose per-coadd level stays below
-    x_lin the sum of coadds is one Poisson draw of the summed mean; between x_lin and
-    saturation the non-linearity is applied to the coadd-mean level of that draw (error of
-    order δ·var/(sat·x), negligible); pixels that may saturate in some coadds are drawn coadd
-    by coadd; pixels saturated in every coadd read coadds·saturation_dn. The read noise of N
-    coadds is one Gaussian of sqrt(N)·σ.
+    summed (NIRC2 returns the sum). The sum is drawn in closed form, whatever the coadds: a
+    pixel whose per-coadd level stays below x_lin and that collects ≥ _NORMAL_MIN_E over the
+    frame (nearly all of them) reads one normal draw of the summed Poisson and read-noise
+    mean and variance; the others (_read_exact) one Poisson draw of the summed mean plus one
+    Gaussian of sqrt(N)·σ of read noise, the non-linearity applied to the coadd-mean level
+    between x_lin and saturation, coadd-by-coadd draws where some coadds may clip, and
+    coadds·saturation_dn where all do.
     """
 
     def __init__(self, config: DetectorConfig | None = None) -> None:
@@ -155,6 +161,9 @@ class Detector:
             self._x_clip = c.linear_limit_dn + (1.0 - math.sqrt(1.0 - 4.0 * k * span)) / (2.0 * k)
         else:
             self._x_clip = c.saturation_dn
+        # per-coadd charge (e⁻) whose mean + 5σ reaches linear_limit_dn: above it, read exactly
+        lim_e = c.linear_limit_dn * c.gain_e_per_dn
+        self._lam_linear_e = ((-5.0 + math.sqrt(25.0 + 4.0 * lim_e)) / 2.0) ** 2
 
     # ---- maps ------------------------------------------------------------------------------
 
@@ -293,52 +302,73 @@ class Detector:
         sl = (slice(y0, y0 + size), slice(x0, x0 + size))
         n = int(coadds)
         g = c.gain_e_per_dn
+        rn_dn = self.read_noise_e(sampmode, reads) / g
 
-        # In-place arithmetic: a 1024² frame holds a handful of 8 MB arrays at a time, however
-        # long the exposure or many the coadds.
-        lam_coadd_e = rate_in * self._response[sl]
-        lam_coadd_e += self._extra_rate[sl]
-        lam_coadd_e += c.dark_e_per_s
-        lam_coadd_e *= itime_s
-        spread = np.sqrt(lam_coadd_e)
-        spread *= 5.0
-        hi = lam_coadd_e + spread            # mean + 5σ per coadd, e⁻
-        lo = np.subtract(lam_coadd_e, spread, out=spread)
-        hi /= g
-        lo /= g
-        out = rng.poisson(lam_coadd_e * n).astype(np.float64)
-        out /= g                             # linear pixels: done
+        # Per-coadd mean charge (e⁻), in place: a 1024² frame holds one float64 and two
+        # float32 arrays at a time, however long the exposure or many the coadds.
+        lam = rate_in * self._response[sl]
+        lam += self._extra_rate[sl]
+        lam += c.dark_e_per_s
+        lam *= itime_s
+        z = rng.standard_normal(lam.shape, dtype=np.float32)
+        # Nearly every pixel is linear in every coadd and collects ≥ _NORMAL_MIN_E over the
+        # frame: its sum of N coadds of Poisson charge and read noise is then one normal of
+        # the summed mean and variance (one draw, float32).  The others are read exactly.
+        out = np.multiply(lam, n / g, out=np.empty(lam.shape, dtype=np.float32),
+                          casting="same_kind")
+        sd = np.multiply(out, np.float32(1.0 / g))          # photon variance, DN²
+        sd += np.float32(n * rn_dn * rn_dn)
+        np.sqrt(sd, out=sd)
+        sd *= z
+        out += sd
+        del sd
+        exact = (lam < _NORMAL_MIN_E / n) | (lam > self._lam_linear_e)
+        if np.any(exact):
+            idx = np.flatnonzero(exact)
+            flat = out.reshape(-1)
+            flat[idx] = self._read_exact(lam.reshape(-1)[idx], n, z.reshape(-1)[idx], rn_dn,
+                                         rng)
+        return out
+
+    def _read_exact(self, lam_e: np.ndarray, n: int, z: np.ndarray, rn_dn: float,
+                    rng: np.random.Generator) -> np.ndarray:
+        """Sum over n coadds (DN) of pixels of per-coadd mean charge lam_e, read exactly.
+
+        Per coadd the charge is Poisson(lam_e), bent by the non-linearity and clipped at
+        saturation; read noise rn_dn per coadd (z: their standard normals).  Pixels linear in
+        every coadd: one Poisson draw of the summed mean.  Between x_lin and saturation the
+        non-linearity is applied to the coadd-mean level of that draw (error of order
+        δ·var/(sat·x), negligible).  Pixels that may clip in some coadds: coadd by coadd (or
+        their normal limit when that would be too many draws); saturated in every coadd:
+        n·saturation_dn.
+        """
+        c = self.config
+        g = c.gain_e_per_dn
+        spread = 5.0 * np.sqrt(lam_e)
+        hi = (lam_e + spread) / g            # mean + 5σ per coadd, DN
+        lo = (lam_e - spread) / g
+        out = rng.poisson(lam_e * n).astype(np.float64)
+        out /= g
         bent = hi > c.linear_limit_dn
         if np.any(bent):
             out[bent] = n * self.response(out[bent] / n)
-        edge = (hi > self._x_clip) & (lo <= self._x_clip)
-        del hi
-        if np.any(edge):
-            idx = np.flatnonzero(edge)
-            lam_edge = lam_coadd_e.ravel()[idx]
-            flat = out.reshape(-1)
-            if n * idx.size <= _MAX_PER_COADD_DRAWS:
+        edge = np.flatnonzero((hi > self._x_clip) & (lo <= self._x_clip))
+        if edge.size:
+            lam_edge = lam_e[edge]
+            if n * edge.size <= _MAX_PER_COADD_DRAWS:
                 # near saturation: some coadds clip, others not — draw them one by one
                 # (in chunks of ≈ 4 M draws, so a frame full of such pixels stays in memory)
                 chunk = max(1, 4_000_000 // n)
-                for i in range(0, idx.size, chunk):
+                for i in range(0, edge.size, chunk):
                     lam = lam_edge[i:i + chunk]
                     per = rng.poisson(np.broadcast_to(lam, (n, lam.size)))
-                    flat[idx[i:i + chunk]] = self.response(per / g).sum(axis=0)
+                    out[edge[i:i + chunk]] = self.response(per / g).sum(axis=0)
             else:
-                flat[idx] = self._sum_of_clipped_coadds(lam_edge, n, rng)
-            del idx, lam_edge
-        full = lo > self._x_clip
-        if np.any(full):
-            out[full] = n * c.saturation_dn
-        del lo, lam_coadd_e
-        rn_dn = self.read_noise_e(sampmode, reads) / g
+                out[edge] = self._sum_of_clipped_coadds(lam_edge, n, rng)
+        out[lo > self._x_clip] = n * c.saturation_dn
         if rn_dn > 0:
-            noise = rng.standard_normal(out.shape)
-            noise *= rn_dn * math.sqrt(n)
-            out += noise
-            del noise
-        return out.astype(np.float32)
+            out += (rn_dn * math.sqrt(n)) * z
+        return out
 
     def _sum_of_clipped_coadds(self, lam_e: np.ndarray, n: int,
                                rng: np.random.Generator) -> np.ndarray:

@@ -174,6 +174,9 @@ def _mft_matrix(coords_m: np.ndarray, n_out: int, center_px: float, pixel_rad: f
     return np.exp(-2j * np.pi * np.outer(theta, coords_m) / wavelength_m)
 
 
+_ROW_PAD = 16   # elements added to the rows of arrays transformed along their columns
+
+
 class _BatchedVortex:
     """HCIPy's multi-scale vortex (its precomputed focal masks), run batched with numpy.
 
@@ -186,6 +189,8 @@ class _BatchedVortex:
     def __init__(self, vortices: list[hp.VortexCoronagraph], pupil_grid: hp.Grid,
                  dtype: type = np.complex128):
         self.dtype = dtype
+        self._buffers_key: tuple[int, int] | None = None
+        self._buffers: tuple[np.ndarray, np.ndarray, np.ndarray] = ()  # type: ignore[assignment]
         p0 = vortices[0].props[0]
         self.cut = tuple(p0.cutout)
         self.pad_shape = tuple(int(v) for v in p0.internal_grid.shape)
@@ -209,34 +214,54 @@ class _BatchedVortex:
                                 np.conj(m1).T.astype(dtype), np.conj(m2).T.astype(dtype),
                                 [mk.astype(dtype) for mk in masks]))
 
+    def _work(self, m: int, n_rows: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Work arrays of a batch of m, kept between calls (a fresh 8-40 MB array is
+        page-faulted in anew each time).  The two transformed along y have their rows padded
+        by _ROW_PAD elements: a 4 KiB row stride maps a column's elements onto a few cache sets
+        and made those transforms ≈ 2× slower (measured); the numbers are the same."""
+        key = (m, n_rows)
+        if self._buffers_key != key:
+            ny, nx = self.pad_shape
+            self._buffers = (np.zeros((m, n_rows, nx), dtype=self.dtype),
+                             np.zeros((m, ny, nx + _ROW_PAD), dtype=self.dtype)[..., :nx],
+                             np.empty((m, ny, nx + _ROW_PAD), dtype=self.dtype)[..., :nx])
+            self._buffers_key = key
+        return self._buffers
+
     def forward(self, pupil: np.ndarray, rows: slice, cols: slice) -> list[np.ndarray]:
         """Lyot-plane fields (m, rows, cols) behind each handedness, before the Lyot stop."""
         e: np.ndarray = pupil.astype(self.dtype, copy=False)
         m = e.shape[0]
         cut_y, cut_x = self.cut
-        ny, nx = self.pad_shape
+        half, padded, work = self._work(m, e.shape[1])
         # Pruned 2-D FFT of the zero-padded pupil: the rows outside the pupil are zero, so
-        # transform along x on the pupil rows only, then along y.
-        half: np.ndarray = np.zeros((m, e.shape[1], nx), dtype=self.dtype)
+        # transform along x on the pupil rows only, then along y.  The transforms run in place
+        # in the kept arrays, so their zero margins are laid again each call.
+        half[:, :, :cut_x.start] = 0
+        half[:, :, cut_x.stop:] = 0
         half[:, :, cut_x] = e
         half = sp_fft.fft(half, axis=-1, overwrite_x=True)
-        padded: np.ndarray = np.zeros((m, ny, nx), dtype=self.dtype)
+        padded[:, :cut_y.start] = 0
+        padded[:, cut_y.stop:] = 0
         padded[:, cut_y, :] = half
         spec = sp_fft.fft(padded, axis=-2, overwrite_x=True)
-        row_idx = np.arange(ny)[cut_y][rows]
-        col_idx = np.arange(nx)[cut_x][cols]
+        r0, r1, _ = rows.indices(e.shape[1])
+        c0, c1, _ = cols.indices(e.shape[2])
+        keep_rows = slice(cut_y.start + r0, cut_y.start + r1)
+        keep_cols = slice(cut_x.start + c0, cut_x.start + c1)
         out = []
         for tf in self.tf0:
             # Inverse: along y for every column, then along x only on the rows we keep.
-            back = sp_fft.ifft(spec * tf, axis=-2, overwrite_x=True)[:, row_idx, :]
+            np.multiply(spec, tf, out=work)
+            back = sp_fft.ifft(work, axis=-2, overwrite_x=True)[:, keep_rows, :]
             back = sp_fft.ifft(back, axis=-1, overwrite_x=True)
-            out.append(back[:, :, col_idx])
+            out.append(np.array(back[:, :, keep_cols]))
         for m1, m2, m1h, m2h, masks in self.levels:
             focal = m1[None] @ e @ m2[None]
             left = m1h[rows]
             right = m2h[:, cols]
             for k, mask in enumerate(masks):
-                out[k] = out[k] + left[None] @ (focal * mask[None]) @ right[None]
+                out[k] += left[None] @ (focal * mask[None]) @ right[None]
         return out
 
 
@@ -333,6 +358,10 @@ class KeckVortexOptics:
         self._rows = slice(int(rows[0]), int(rows[-1]) + 1)
         self._cols = slice(int(cols[0]), int(cols[-1]) + 1)
         self._lyot_crop = lyot[self._rows, self._cols]
+        crop32 = self._lyot_crop.astype(np.float32)
+        # float32 only when it holds the stop exactly (then the products are the same numbers)
+        self._lyot_crop_f32 = crop32 if np.array_equal(crop32, self._lyot_crop) else \
+            self._lyot_crop
         off_axis = self._aperture_2d * lyot
         # Total off-axis PSF power through the Lyot stop: the image unit.
         self._power_ref = float(np.sum(off_axis**2) * self._dx_m**2)
@@ -469,10 +498,12 @@ class KeckVortexOptics:
             lyot_fields = self._batched.forward(pupil, self._rows, self._cols)
         else:
             lyot_fields = [pupil[:, self._rows, self._cols]]
+        # The stop's transmissions are multiples of 1/64 (supersampled), exact in float32: the
+        # product in the field's own precision is the one the float64 stop gave, cast back.
+        crop = self._lyot_crop_f32 if lyot_fields[0].dtype == np.complex64 else self._lyot_crop
         out = []
         for lyot in lyot_fields:
-            e = lyot * self._lyot_crop[None]
-            out.append(ay @ e.astype(ay.dtype, copy=False) @ axt)
+            out.append(ay @ (lyot * crop[None]).astype(ay.dtype, copy=False) @ axt)
         return out
 
     def intensities(self, tt_lod: np.ndarray, *, center_px: tuple[float, float] | None = None,

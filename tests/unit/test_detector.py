@@ -222,3 +222,54 @@ def test_many_near_saturation_coadds_are_summed_with_the_right_statistics(monkey
     assert np.mean(fast) == pytest.approx(np.mean(exact), rel=2e-4)
     assert np.std(fast) == pytest.approx(np.std(exact), rel=0.05)
     assert np.max(fast) <= n * c.saturation_dn + 1e-6
+
+
+def _coadd_by_coadd(lam_e: float, coadds: int, rn_e: float, g: float, size: int,
+                    rng: np.random.Generator) -> np.ndarray:
+    """The read-out as the detector does it, literally: each coadd's Poisson charge and its
+    read noise, summed (DN)."""
+    total = np.zeros(size)
+    for _ in range(coadds):
+        total += rng.poisson(lam_e, size) / g + (rn_e / g) * rng.standard_normal(size)
+    return total
+
+
+@pytest.mark.parametrize(("lam_e", "coadds", "sampmode"),
+                         [(1.0e4, 1, 3), (2.0e3, 5, 2), (1.5e4, 50, 2)])
+def test_closed_form_read_out_has_the_law_of_its_coadds(lam_e, coadds, sampmode):
+    # Linear pixels that collect ≥ 10⁴ e⁻ read one normal draw of their coadds' summed mean
+    # and variance (sim.detector._NORMAL_MIN_E): its law is that of the coadd-by-coadd sum of
+    # Poisson charge and read noise, down to the skewness at the 10⁴ e⁻ edge (MCDS: less read
+    # noise to hide it).
+    from scipy import stats
+
+    det = Detector(DetectorConfig(seed=3, bad_pixel_fraction=0.0, dark_e_per_s=0.0))
+    c = det.config
+    itime = 0.5
+    rate = np.full((256, 256), lam_e / itime)
+    frames = np.concatenate([det.read(rate, itime, coadds, sampmode,
+                                      np.random.default_rng(10 + k)).ravel()
+                             for k in range(4)]).astype(np.float64)
+    ref = _coadd_by_coadd(lam_e, coadds, det.read_noise_e(sampmode), c.gain_e_per_dn,
+                          frames.size, np.random.default_rng(99))
+    n = frames.size
+    sd = ref.std()
+    assert abs(frames.mean() - ref.mean()) < 5 * sd * np.sqrt(2.0 / n)
+    assert frames.var() / ref.var() == pytest.approx(1.0, abs=5 * np.sqrt(4.0 / n))
+    assert stats.skew(frames) == pytest.approx(stats.skew(ref), abs=5 * np.sqrt(12.0 / n))
+    assert stats.ks_2samp(frames, ref).pvalue > 1e-4
+
+
+def test_few_electrons_stay_poisson():
+    # Below 10⁴ e⁻ per frame (dead pixels, the shortest frames) the charge is drawn from
+    # Poisson: without read noise a frame then reads whole electrons.
+    det = Detector(DetectorConfig(seed=4, bad_pixel_fraction=0.0, dark_e_per_s=0.0,
+                                  read_noise_e=0.0))
+    g = det.config.gain_e_per_dn
+    few = det.read(np.full((128, 128), 30.0), 1.0, 3, 2, np.random.default_rng(5)) * g
+    assert np.array_equal(few, np.round(few))
+    assert few.mean() == pytest.approx(90.0, rel=0.01)
+    assert few.var() == pytest.approx(90.0, rel=0.05)
+    many = det.read(np.full((128, 128), 4.0e3), 1.0, 3, 2, np.random.default_rng(5)) * g
+    assert not np.array_equal(many, np.round(many))   # the normal draw: not whole electrons
+    assert many.var() == pytest.approx(1.2e4, rel=0.05)
