@@ -72,35 +72,43 @@ _STAGES: list[tuple[Any, str, str]] = [
 
 
 class StageClock:
-    """Exclusive wall time per stage label, accumulated while the wrapped functions run."""
+    """Exclusive wall and CPU time (this thread's) per stage label, accumulated while the
+    wrapped functions run.  CPU time is less inflated by other work on a shared machine; wall
+    time is what counts for stages that wait (the archive's fsyncs, the socket transfer)."""
 
     def __init__(self) -> None:
-        self.totals: dict[str, float] = defaultdict(float)
+        self.totals: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])
         self._stack: list[list[float]] = []
+
+    def _add(self, label: str, wall: float, cpu: float) -> None:
+        t = self.totals[label]
+        t[0] += wall
+        t[1] += cpu
 
     def wrap(self, fn: Callable[..., Any], label: str) -> Callable[..., Any]:
         """fn, its time charged to label less the time of the stages it calls."""
         def timed(*args: Any, **kwargs: Any) -> Any:
-            self._stack.append([0.0])
-            start = time.perf_counter()
+            self._stack.append([0.0, 0.0])
+            wall0, cpu0 = time.perf_counter(), time.thread_time()
             try:
                 return fn(*args, **kwargs)
             finally:
-                spent = time.perf_counter() - start
-                children = self._stack.pop()[0]
-                self.totals[label] += spent - children
+                wall, cpu = time.perf_counter() - wall0, time.thread_time() - cpu0
+                children = self._stack.pop()
+                self._add(label, wall - children[0], cpu - children[1])
                 if self._stack:
-                    self._stack[-1][0] += spent
+                    self._stack[-1][0] += wall
+                    self._stack[-1][1] += cpu
         return timed
 
     @contextmanager
     def stage(self, label: str) -> Iterator[None]:
         """Time a block as one stage."""
-        start = time.perf_counter()
+        wall0, cpu0 = time.perf_counter(), time.thread_time()
         try:
             yield
         finally:
-            self.totals[label] += time.perf_counter() - start
+            self._add(label, time.perf_counter() - wall0, time.thread_time() - cpu0)
 
 
 @contextmanager
@@ -166,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for i in range(args.frames + 1):
             clock.totals.clear()
-            wall0 = time.perf_counter()
+            wall0, cpu0 = time.perf_counter(), time.thread_time()
             with instrumented(clock):
                 exposure = world.expose(t, s)
             with clock.stage("serialisation: encode, loopback transfer, decode"):
@@ -199,8 +207,8 @@ def main(argv: list[str] | None = None) -> int:
                                                                     frame=frame)))
             with clock.stage("daemon: telemetry message"):
                 encode_event(f"{events.TELEMETRY_PREFIX}frame.", dict(data), seq=i)
-            totals = dict(clock.totals)
-            totals["whole frame"] = time.perf_counter() - wall0
+            totals = {k: tuple(v) for k, v in clock.totals.items()}
+            totals["whole frame"] = (time.perf_counter() - wall0, time.thread_time() - cpu0)
             if i > 0:   # the first frame builds the simulator's caches
                 per_frame.append(totals)
             t += exposure.duration_s
@@ -211,23 +219,30 @@ def main(argv: list[str] | None = None) -> int:
         ctx.term()
         tmp.cleanup()
     labels = list(dict.fromkeys(lbl for f in per_frame for lbl in f))
-    medians = {lbl: statistics.median(f.get(lbl, 0.0) for f in per_frame) for lbl in labels}
-    whole = medians.pop("whole frame")
+    wall = {lbl: statistics.median(f.get(lbl, (0.0, 0.0))[0] for f in per_frame)
+            for lbl in labels}
+    cpu = {lbl: statistics.median(f.get(lbl, (0.0, 0.0))[1] for f in per_frame)
+           for lbl in labels}
+    whole_wall, whole_cpu = wall.pop("whole frame"), cpu.pop("whole frame")
     doc = {"kind": args.kind, "scenario": args.scenario, "profile": args.profile,
            "frames": len(per_frame), "setup": {"itime_s": s.itime_s, "coadds": s.coadds,
                                                "subarray": s.subarray},
            "realisations": world.realisations_for(s),
-           "stage_median_ms": {k: v * 1e3 for k, v in medians.items()},
-           "whole_frame_median_ms": whole * 1e3,
+           "stage_wall_median_ms": {k: v * 1e3 for k, v in wall.items()},
+           "stage_cpu_median_ms": {k: v * 1e3 for k, v in cpu.items()},
+           "whole_frame_wall_median_ms": whole_wall * 1e3,
+           "whole_frame_cpu_median_ms": whole_cpu * 1e3,
            "machine": {"python": platform.python_version(), "nproc": os.cpu_count(),
                        "load_average_1min": os.getloadavg()[0]}}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     print(f"{args.kind} frame ({s.subarray} px, {s.itime_s:g} s × {s.coadds}, "
-          f"{doc['realisations']} AO realisations), {len(per_frame)} frames, median ms:")
-    for label, v in sorted(medians.items(), key=lambda kv: -kv[1]):
-        print(f"  {label:<62} {v * 1e3:8.1f}  {100 * v / whole:5.1f} %")
-    print(f"  {'whole frame':<62} {whole * 1e3:8.1f}")
+          f"{doc['realisations']} AO realisations), {len(per_frame)} frames, medians:")
+    print(f"  {'stage':<62} {'wall ms':>8} {'CPU ms':>8} {'of CPU':>7}")
+    for label in sorted(wall, key=lambda k: -cpu[k]):
+        print(f"  {label:<62} {wall[label] * 1e3:8.1f} {cpu[label] * 1e3:8.1f} "
+              f"{100 * cpu[label] / whole_cpu:6.1f} %")
+    print(f"  {'whole frame':<62} {whole_wall * 1e3:8.1f} {whole_cpu * 1e3:8.1f}")
     print(f"wrote {args.out}")
     return 0
 

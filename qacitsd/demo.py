@@ -52,11 +52,15 @@ def _say(stream: TextIO, text: str) -> None:
     stream.flush()
 
 
-async def _follow(client: DaemonClient, start_args: dict[str, Any], say: Any
-                  ) -> dict[str, Any]:
-    """Start the sequence, print its progress from telemetry, return its end event."""
+async def _follow(client: DaemonClient, start_args: dict[str, Any], say: Any,
+                  started: list[float]) -> dict[str, Any]:
+    """Start the sequence, print its progress from telemetry, return its end event.
+
+    `started` gets the wall clock (time.perf_counter) at which the `start` command went out.
+    """
     sub = client.subscribe(["state", "frame", "fault", "sequence", "calibration"])
     try:
+        started.append(time.perf_counter())
         reply = await client.request("start", {"params": start_args})
         sequence_id = reply["sequence_id"]
         say(f"  sequence {sequence_id} started")
@@ -170,7 +174,10 @@ async def run(args: argparse.Namespace, say: Any) -> dict[str, Any]:
                               telemetry_endpoint=daemon.ready["telemetry"])
         try:
             params = {"science.frames": args.frames, **args.params}
-            end = await _follow(client, params, say)
+            t_sky0 = await _virtual_time(sim.ready["control"])
+            started: list[float] = []
+            end = await _follow(client, params, say, started)
+            wall_s = time.perf_counter() - started[0]
             status = await client.request("status")
         finally:
             client.close()
@@ -181,6 +188,11 @@ async def run(args: argparse.Namespace, say: Any) -> dict[str, Any]:
             "outcome": end.get("outcome"), "reason": end.get("reason", ""),
             "converged": False,   # summarize says: science frames were taken
             "calibration": status.get("calibration"),
+            # from the `start` command to the sequence's end (process start-up excluded),
+            # the daemon's estimates, archive and telemetry included
+            "sequence_wall_s": wall_s,
+            "sequence_sky_s": t_end - t_sky0,
+            "speedup": (t_end - t_sky0) / wall_s if wall_s > 0 else math.nan,
         }
         if data_dir is not None:
             result.update(summarize(data_dir, mas_per_lod=plate.lod_mas, t_end_s=t_end))
@@ -217,6 +229,8 @@ def _report(result: dict[str, Any], say: Any) -> None:
             f"(Keck Oct 2015: 2.4 mas stability, 4.5 mas accuracy)")
     if "data_dir" in result:
         say(f"{result['frames_written']} frames written to {result['data_dir']}")
+    say(f"the sequence took {result['sequence_wall_s']:.1f} s of wall time for "
+        f"{result['sequence_sky_s']:.0f} s of sky time: {result['speedup']:.0f}× real time")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -602,12 +602,19 @@ class KeckVortexOptics:
             base = self._complex_exp(self._phase(tts[start:stop], None, k)) * aperture[None]
             mu = np.exp(-0.5 * var[None] * (k * k)[:, None, None])
             resid = self._complex_exp(screens[start:stop] * k[:, None, None])
-            pupil = np.concatenate([base * mu, base * (resid - mu)])
+            b = stop - start
+            if coronagraph:
+                # The vortex takes the fields in its own precision: cast each product as it
+                # is made (the same numbers as casting the float64 products afterwards).
+                pupil = np.empty((2 * b, *base.shape[1:]), dtype=self._batched.dtype)
+                np.multiply(base, mu, out=pupil[:b], casting="same_kind")
+                np.multiply(base, resid - mu, out=pupil[b:], casting="same_kind")
+            else:
+                pupil = np.concatenate([base * mu, base * (resid - mu)])
             ay, axt = self._mft_stack(n_pix, center, lams[start:stop])
             if ay.shape[0] > 1:   # one pair per wavelength serves both halves of `pupil`
                 ay, axt = np.concatenate([ay, ay]), np.concatenate([axt, axt])
             weight = scale_int[start:stop, None, None]
-            b = stop - start
             fields = self._to_detector(pupil, coronagraph, ay, axt)
             for f in fields:
                 e0, d = f[:b], f[b:]

@@ -9,6 +9,7 @@ import functools
 import json
 import math
 import os
+import queue
 import re
 import signal
 import sys
@@ -149,11 +150,13 @@ def _parse(model: type[A], req: ServerRequest) -> A:
 
 def _in_daemon_thread(lock: threading.Lock, fn: Callable[[], T], *,
                       name: str = "sim-render") -> asyncio.Future[T]:
-    """Run fn in a daemon thread (one at a time, under `lock`).
+    """Run fn in the render thread (one at a time, under `lock`).
 
     The event loop only ever awaits the returned future, so every port keeps answering while
     fn runs; a daemon thread never holds up process exit on SIGTERM.  Cancelling the future
-    does not stop fn: a render is stopped through its cancel event (World.expose).
+    does not stop fn: a render is stopped through its cancel event (World.expose).  One
+    long-lived thread runs every job: a new thread per frame got a fresh malloc arena, whose
+    frame-sized arrays were page-faulted in anew each time (≈ 10 % of a science frame).
     """
     loop = asyncio.get_running_loop()
     fut: asyncio.Future[T] = loop.create_future()
@@ -177,8 +180,27 @@ def _in_daemon_thread(lock: threading.Lock, fn: Callable[[], T], *,
         with contextlib.suppress(RuntimeError):
             loop.call_soon_threadsafe(settle, value, None)
 
-    threading.Thread(target=work, name=name, daemon=True).start()
+    _worker(name).put(work)
     return fut
+
+
+_workers: dict[str, queue.SimpleQueue[Callable[[], None]]] = {}
+_workers_lock = threading.Lock()
+
+
+def _worker(name: str) -> queue.SimpleQueue[Callable[[], None]]:
+    """The job queue of the long-lived daemon thread `name` (started on first use)."""
+    with _workers_lock:
+        jobs = _workers.get(name)
+        if jobs is None:
+            jobs = _workers[name] = queue.SimpleQueue()
+
+            def run() -> None:
+                while True:
+                    jobs.get()()
+
+            threading.Thread(target=run, name=name, daemon=True).start()
+        return jobs
 
 
 # --------------------------------------------------------------------------------------------
