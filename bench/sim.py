@@ -61,17 +61,19 @@ def _time_frames(world: World, settings: Any, n: int,
     return wall, cpu, t
 
 
-def _propagation_ms(world: World, n: int) -> list[float]:
+def _propagation_ms(world: World, n: int) -> tuple[list[float], list[float]]:
+    """Wall and CPU ms of one coronagraphic propagation (one field, one AO screen)."""
     o = world.optics
     p = world.profile.sampling.patch_px
     screens = world.ao_screens(0.0, 1.0, 1)
-    out = []
+    wall, cpu = [], []
     for _ in range(n):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         o.intensities(np.array([[0.05, -0.03]]), phase_screens=screens, coronagraph=True,
                       patch_px=p)
-        out.append((time.perf_counter() - start) * 1e3)
-    return out
+        wall.append((time.perf_counter() - start) * 1e3)
+        cpu.append((time.process_time() - start_cpu) * 1e3)
+    return wall, cpu
 
 
 def _di_noise(cfg: Any, profile: str, realisations: int, n_frames: int) -> dict[str, float]:
@@ -136,9 +138,20 @@ def main(argv: list[str] | None = None) -> int:
     warm_s = time.perf_counter() - start
     world.expose(20.0, sci)
     load_start = os.getloadavg()[0]
-    opt_times, opt_cpu, t = _time_frames(world, opt, args.frames, 100.0)
-    sci_times, sci_cpu, _ = _time_frames(world, sci, args.frames, t)
-    prop = _propagation_ms(world, max(5, args.frames))
+    # Propagations, optimisation and science frames interleaved: the ratios of one run see
+    # the same machine (its load drifts).
+    prop, prop_cpu, opt_times, opt_cpu, sci_times, sci_cpu = [], [], [], [], [], []
+    t = 100.0
+    for _ in range(args.frames):
+        pw, pc = _propagation_ms(world, 2)
+        prop += pw
+        prop_cpu += pc
+        w, c, t = _time_frames(world, opt, 1, t)
+        opt_times += w
+        opt_cpu += c
+        w, c, t = _time_frames(world, sci, 1, t)
+        sci_times += w
+        sci_cpu += c
     n_opt, n_sci = world.realisations_for(opt), world.realisations_for(sci)
     # The simulator's own footprint: one World after its frames (what qacits-sim holds).
     rss_world_mb = _peak_rss_mb()
@@ -155,7 +168,17 @@ def main(argv: list[str] | None = None) -> int:
     slope = scenario_outer_slope(cfg, scenario_name=args.scenario, profile=args.profile)
     slope_ratio = slope["outer_a"] / model.outer.a
 
+    prop_s = statistics.median(prop) / 1e3
+    prop_cpu_s = statistics.median(prop_cpu) / 1e3
     result = {
+        # a frame's cost over its optics': realisations × one propagation (issue 18: ≤ 1.5)
+        "sci_frame_over_propagations": statistics.median(sci_times) / (n_sci * prop_s),
+        "opt_frame_over_propagations": statistics.median(opt_times) / (n_opt * prop_s),
+        "sci_frame_over_propagations_cpu": statistics.median(sci_cpu) / (n_sci * prop_cpu_s),
+        "opt_frame_over_propagations_cpu": statistics.median(opt_cpu) / (n_opt * prop_cpu_s),
+        "propagations_note": ("the speckle split (sim.optics.speckle_terms) propagates two "
+                              "fields a realisation, its coherent and its residual one: "
+                              "2 × realisations propagations a frame"),
         "opt_frame_median_s": statistics.median(opt_times),
         "sci_frame_median_s": statistics.median(sci_times),
         "peak_rss_mb": rss_world_mb,
@@ -177,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
                          "mean of the per-seed stds"),
         "paper_in_sequence_std_mas": list(PAPER_IN_SEQUENCE_STD_MAS),
         "propagation_median_ms": statistics.median(prop),
+        "propagation_cpu_median_ms": statistics.median(prop_cpu),
         "propagation_per_realisation_note": "one coronagraphic propagation, one AO screen",
         "opt_frame_cpu_median_s": statistics.median(opt_cpu),
         "sci_frame_cpu_median_s": statistics.median(sci_cpu),
@@ -209,6 +233,10 @@ def main(argv: list[str] | None = None) -> int:
          f"{result['sci_frame_cpu_median_s']:.3f} s", ""),
         ("peak RSS", f"{result['peak_rss_mb']:.0f} MB", f"≤ {TARGETS['peak_rss_mb']:.0f} MB"),
         ("one coronagraphic propagation, median", f"{result['propagation_median_ms']:.1f} ms", ""),
+        ("science frame / (realisations × propagation)",
+         f"{result['sci_frame_over_propagations']:.2f}", "≤ 1.5 (split: 2 a realisation)"),
+        ("optimisation frame / (realisations × propagation)",
+         f"{result['opt_frame_over_propagations']:.2f}", "≤ 1.5 (split: 2 a realisation)"),
         ("first frame (builds caches)", f"{warm_s:.2f} s", ""),
     ]
     for nz in noise:

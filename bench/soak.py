@@ -1,14 +1,24 @@
 """Soak: ≥ 2 h of sky time of science while 20 clients poll and 2 watch; nothing may be lost.
 
-Run: .venv/bin/python bench/soak.py [--sky-hours 2] [--clients 20] [--rate 10] [--profile full]
+Run: .venv/bin/python bench/soak.py [--sky-hours 2 | --frames 1000] [--clients 20] [--rate 10]
+     [--profile full] [--time-scale 0] [--wall-limit S] [--probe [--tracemalloc]]
 
-`qacits-sim serve` (keck-oct2015, time scale 0) and `qacitsd` run as processes.  Once science
-has begun, 20 clients each send `status` and `get` alternately at ≥ 10 requests per second and
-2 more follow the telemetry (`watch`), until the sequence has covered the sky time asked for.
+`qacits-sim serve` (keck-oct2015, time scale 0 unless --time-scale) and `qacitsd` run as
+processes.  Once science has begun, 20 clients each send `status` and `get` alternately at
+≥ 10 requests per second and 2 more follow the telemetry (`watch`), until the sequence has
+covered the sky time (or the science frames) asked for, or --wall-limit seconds have passed
+(the sequence is then stopped: a paced run, --time-scale 1, covers a few frames only).
 Reports frames lost (science frames the sequence took that are not in the archive: must be
 0), command errors (must be 0), the p99 latency of those requests (target ≤ 10 ms) and the
-daemon's memory growth (RSS from the start of science to the end), and writes
-bench/results/soak.json with frames_lost, command_errors, p99_ms and rss_growth_mb.
+daemon's memory: its RSS every 10 science frames, and its growth after warm-up in KB per
+frame (target ≤ 1), a least-squares slope over the frames after warm-up.  Warm-up is the first
+100 science frames, and longer if the daemon's command server has not yet filled its bounded
+memory of request ids (instruments.wire.DEFAULT_ID_MEMORY ids, ≈ 4 MB): that fill, at ≈ 250
+bytes a request, is what an unbounded-looking growth of ≈ 20 KB a frame was in a short soak.
+--probe runs the daemon under bench/daemon_probe.py: its event-loop lag and GC pauses go into
+the JSON (and with --tracemalloc, snapshots of its allocations at frames 100 and the last one
+but ten, diffed into the JSON's top growth sites; tracemalloc slows the daemon: no latency
+figures then).  Writes bench/results/soak.json (or --out).
 """
 
 from __future__ import annotations
@@ -19,6 +29,7 @@ import json
 import math
 import os
 import platform
+import signal
 import statistics
 import sys
 import tempfile
@@ -29,6 +40,7 @@ from typing import Any
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)
 
+from instruments.wire import DEFAULT_ID_MEMORY
 from qacitsd import launch
 from qacitsd.archive import verify_archive
 from qacitsd.client import DaemonClient, DaemonClientError
@@ -39,6 +51,31 @@ from qacitsd.settings import load_settings
 # 0.5 s × 50 + overheads + the 3 s settle of its correction: 48.7 s measured; sized low so
 # that the run covers at least the sky time asked for
 SCIENCE_FRAME_SKY_S = 48.0
+WARMUP_FRAMES = 100
+PROBE = Path(__file__).resolve().parent / "daemon_probe.py"
+
+
+def growth_kb_per_frame(series: list[tuple[int, float]], first_frame: int) -> float:
+    """Least-squares slope (KB per frame) of RSS (MB) against the frame, from first_frame on."""
+    pts = [(k, mb) for k, mb in series if k >= first_frame]
+    if len(pts) < 3:
+        return math.nan
+    n = len(pts)
+    mk = sum(k for k, _ in pts) / n
+    mm = sum(mb for _, mb in pts) / n
+    var = sum((k - mk) ** 2 for k, _ in pts)
+    return 1024.0 * sum((k - mk) * (mb - mm) for k, mb in pts) / var if var else math.nan
+
+
+def top_growth(before: Path, after: Path, limit: int = 8) -> list[dict[str, Any]]:
+    """The allocation sites that grew most between two tracemalloc snapshots."""
+    import tracemalloc
+
+    diff = tracemalloc.Snapshot.load(str(after)).compare_to(
+        tracemalloc.Snapshot.load(str(before)), "traceback")
+    return [{"size_diff_kb": d.size_diff / 1024.0, "count_diff": d.count_diff,
+             "traceback": [f"{f.filename}:{f.lineno}" for f in d.traceback][-6:]}
+            for d in diff[:limit]]
 
 
 def rss_mb(pid: int) -> float:
@@ -91,12 +128,18 @@ async def watcher(client: DaemonClient, stop: asyncio.Event, frames: set[int]) -
 
 async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     """Run it all; the result document."""
-    n_frames = math.ceil(args.sky_hours * 3600.0 / SCIENCE_FRAME_SKY_S)
-    sim = launch.start("qacits-sim", launch.sim_argv(scenario="keck-oct2015",
-                                                      profile=args.profile), work / "sim.log")
-    daemon = launch.start("qacitsd", launch.daemon_argv(
-        camera=sim.ready["camera"], telescope=sim.ready["telescope"], data_root=work / "data"),
-        work / "qacitsd.log")
+    n_frames = args.frames or math.ceil(args.sky_hours * 3600.0 / SCIENCE_FRAME_SKY_S)
+    sim = launch.start("qacits-sim", launch.sim_argv(
+        scenario="keck-oct2015", profile=args.profile, time_scale=args.time_scale),
+        work / "sim.log")
+    argv = launch.daemon_argv(camera=sim.ready["camera"], telescope=sim.ready["telescope"],
+                              data_root=work / "data")
+    probe_json = work / "probe.json"
+    if args.probe:   # python -m qacitsd.app … → python bench/daemon_probe.py [--tm] JSON …
+        argv = [argv[0], str(PROBE), *(["--tracemalloc"] if args.tracemalloc else []),
+                str(probe_json), *argv[3:]]
+    daemon = launch.start("qacitsd", argv, work / "qacitsd.log")
+    snapshot_at = {WARMUP_FRAMES, max(WARMUP_FRAMES + 1, n_frames - 10)}
     control = DaemonClient(daemon.ready["command"], token="soak@localhost/control",
                            timeout_s=30.0, telemetry_endpoint=daemon.ready["telemetry"])
     stop = asyncio.Event()
@@ -115,6 +158,8 @@ async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                 if got[1].get("state") == "science":
                     break
             rss0 = rss_mb(daemon.pid)
+            if args.probe:
+                os.kill(daemon.pid, signal.SIGUSR2)   # the probe's statistics start now
             wall0 = time.monotonic()
             pollers = [asyncio.create_task(poller(daemon.ready["command"], args.rate, stop,
                                                   times_ms, errors, i))
@@ -122,6 +167,8 @@ async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
             watchers = [asyncio.create_task(watcher(control, stop, watched[i]))
                         for i in range(2)]
             end: dict[str, Any] = {}
+            stopping = False
+            id_memory_full_at = 0   # the first science frame after the id memory filled
             while True:   # until the sequence ends
                 got = await sub.next(timeout_s=600.0)
                 if got is None:
@@ -130,6 +177,14 @@ async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                 if topic == "frame" and data.get("kind") == "science":
                     science_t_s.append(float(data.get("t_s") or math.nan))
                     k = int(data.get("index") or 0)
+                    if args.tracemalloc and k in snapshot_at:
+                        os.kill(daemon.pid, signal.SIGUSR1)
+                    if len(times_ms) < DEFAULT_ID_MEMORY:
+                        id_memory_full_at = k + 1
+                    if (args.wall_limit and not stopping
+                            and time.monotonic() - wall0 > args.wall_limit):
+                        stopping = True
+                        await control.request("stop")
                     if k % 10 == 0:   # progress on stderr: a long run is not silent
                         rss_series.append((k, rss_mb(daemon.pid)))
                         sys.stderr.write(f"soak: science frame {k}/{n_frames}, "
@@ -165,6 +220,14 @@ async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     table = summarize(data_dir, mas_per_lod=lod_mas, t_end_s=math.nan)
     times_ms.sort()
     n = len(times_ms)
+    warmup = max(WARMUP_FRAMES, id_memory_full_at)
+    extra: dict[str, Any] = {}
+    if args.probe and probe_json.exists():
+        extra["probe"] = json.loads(probe_json.read_text(encoding="utf-8"))
+        snaps = sorted(work.glob("probe.snap*"))
+        if len(snaps) >= 2:
+            extra["tracemalloc_top_growth"] = top_growth(snaps[0], snaps[-1])
+            extra["tracemalloc_frames"] = sorted(snapshot_at)
     return {
         "frames_lost": done - science_files,
         "command_errors": len(errors),
@@ -172,6 +235,11 @@ async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         "p50_ms": statistics.median(times_ms) if n else math.nan,
         "max_ms": times_ms[-1] if n else math.nan,
         "rss_growth_mb": rss1 - rss0,
+        "rss_growth_after_warmup_kb_per_frame": growth_kb_per_frame(rss_series, warmup),
+        "rss_growth_from_frame_100_kb_per_frame": growth_kb_per_frame(rss_series,
+                                                                     WARMUP_FRAMES),
+        "warmup_frames": warmup,
+        "id_memory_full_at_frame": id_memory_full_at,
         "rss_start_mb": rss0, "rss_end_mb": rss1, "rss_mb_by_frame": rss_series,
         "science_frames": done, "science_frames_asked": n_frames,
         # first to last frame start, plus one frame's period: the sky time science covered
@@ -185,7 +253,8 @@ async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         "watchers_missed_frames": [done - len(w) for w in watched],
         "outcome": end.get("outcome"), "fault": status.get("fault"),
         "archive_problems": archived["problems"][:10],
-        "errors": errors[:10], "profile": args.profile,
+        "errors": errors[:10], "profile": args.profile, "time_scale": args.time_scale,
+        "wall_limit_s": args.wall_limit, **extra,
         "machine": {"python": platform.python_version(), "nproc": os.cpu_count(),
                     "load_average_1min": os.getloadavg()[0]},
     }
@@ -195,6 +264,16 @@ def main(argv: list[str] | None = None) -> int:
     """Run the soak, print a table and write the JSON."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sky-hours", type=float, default=2.0)
+    ap.add_argument("--frames", type=int, default=0,
+                    help="science frames (instead of --sky-hours)")
+    ap.add_argument("--time-scale", type=float, default=0.0,
+                    help="the simulator's time scale: 0 event to event, 1 real time")
+    ap.add_argument("--wall-limit", type=float, default=0.0, metavar="S",
+                    help="stop the sequence after S s of wall time in science (0: never)")
+    ap.add_argument("--probe", action="store_true",
+                    help="run the daemon under bench/daemon_probe.py (loop lag, GC pauses)")
+    ap.add_argument("--tracemalloc", action="store_true",
+                    help="with --probe: tracemalloc snapshots of the daemon (slows it)")
     ap.add_argument("--clients", type=int, default=20)
     ap.add_argument("--rate", type=float, default=10.0, help="requests per second per client")
     ap.add_argument("--profile", default="full", choices=("fast", "full"))
@@ -214,7 +293,8 @@ def main(argv: list[str] | None = None) -> int:
           f"of sky time in {result['wall_s']:.0f} s wall, {args.clients} clients at "
           f"{args.rate:g} req/s + 2 watchers ({result['requests_per_s']:.0f} req/s in all)")
     for key, target in (("frames_lost", "0"), ("command_errors", "0"), ("p99_ms", "≤ 10"),
-                        ("p50_ms", ""), ("rss_growth_mb", "")):
+                        ("p50_ms", ""), ("rss_growth_mb", ""),
+                        ("rss_growth_after_warmup_kb_per_frame", "≤ 1")):
         value = result[key]
         print(f"  {key:<16} {value:10.3f}  {target}" if isinstance(value, float)
               else f"  {key:<16} {value:10d}  {target}")
@@ -226,8 +306,14 @@ def main(argv: list[str] | None = None) -> int:
           + (f" ({result['fault']['code']}: {result['fault']['reason']})" if result["fault"]
              else ""))
     print(f"wrote {args.out}")
+    if "probe" in result:
+        pr = result["probe"]
+        print(f"  daemon event-loop lag p99 {pr['loop_lag_p99_ms']:.2f} ms, max "
+              f"{pr['loop_lag_max_ms']:.1f} ms; GC: "
+              + ", ".join(f"gen{g} {v['count']}× max {v['max_ms']:.1f} ms"
+                          for g, v in pr["gc"].items()))
     ok = (result["frames_lost"] == 0 and result["command_errors"] == 0
-          and result["outcome"] == "completed")
+          and result["outcome"] in ("completed", "stopped" if args.wall_limit else "completed"))
     return 0 if ok else 1
 
 

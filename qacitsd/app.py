@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import signal
@@ -177,6 +178,11 @@ async def run(settings: Settings) -> int:
         "instruments": {k: v.get("ok", False) for k, v in instruments.items()},
         "curve": auth.curve,
         "config": settings.source, "version": __version__}
+    # Start-up leaves ≈ 10⁶ objects (numpy, scipy, astropy, pydantic): each full collection
+    # traversed them all, a 100-250 ms pause of every request (measured, bench/soak.py
+    # --probe).  Frozen, they are never traversed again; what the night allocates still is.
+    gc.collect()
+    gc.freeze()
     sys.stdout.write(json.dumps(ready) + "\n")
     sys.stdout.flush()
     log.info("ready", **{k: v for k, v in ready.items() if k != "event"})
