@@ -15,8 +15,8 @@ frame (target ≤ 1), a least-squares slope over the frames after warm-up.  Warm
 100 science frames, and longer if the daemon's command server has not yet filled its bounded
 memory of request ids (instruments.wire.DEFAULT_ID_MEMORY ids, ≈ 4 MB): that fill, at ≈ 250
 bytes a request, is what an unbounded-looking growth of ≈ 20 KB a frame was in a short soak.
---probe runs the daemon under bench/daemon_probe.py: its event-loop lag and GC pauses go into
-the JSON (and with --tracemalloc, snapshots of its allocations at frames 100 and the last one
+--probe runs the daemon under bench/tools/daemon_probe.py: its event-loop lag and GC pauses go
+into the JSON (and with --tracemalloc, snapshots of its allocations at frames 100 and the last one
 but ten, diffed into the JSON's top growth sites; tracemalloc slows the daemon: no latency
 figures then).  Writes bench/results/soak.json (or --out).
 """
@@ -52,7 +52,7 @@ from qacitsd.settings import load_settings
 # that the run covers at least the sky time asked for
 SCIENCE_FRAME_SKY_S = 48.0
 WARMUP_FRAMES = 100
-PROBE = Path(__file__).resolve().parent / "daemon_probe.py"
+PROBE = Path(__file__).resolve().parent / "tools" / "daemon_probe.py"
 
 
 def growth_kb_per_frame(series: list[tuple[int, float]], first_frame: int) -> float:
@@ -135,7 +135,7 @@ async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     argv = launch.daemon_argv(camera=sim.ready["camera"], telescope=sim.ready["telescope"],
                               data_root=work / "data")
     probe_json = work / "probe.json"
-    if args.probe:   # python -m qacitsd.app … → python bench/daemon_probe.py [--tm] JSON …
+    if args.probe:   # python -m qacitsd.app … → python bench/tools/daemon_probe.py … JSON …
         argv = [argv[0], str(PROBE), *(["--tracemalloc"] if args.tracemalloc else []),
                 str(probe_json), *argv[3:]]
     daemon = launch.start("qacitsd", argv, work / "qacitsd.log")
@@ -271,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--wall-limit", type=float, default=0.0, metavar="S",
                     help="stop the sequence after S s of wall time in science (0: never)")
     ap.add_argument("--probe", action="store_true",
-                    help="run the daemon under bench/daemon_probe.py (loop lag, GC pauses)")
+                    help="run the daemon under bench/tools/daemon_probe.py (loop lag, GC)")
     ap.add_argument("--tracemalloc", action="store_true",
                     help="with --probe: tracemalloc snapshots of the daemon (slows it)")
     ap.add_argument("--clients", type=int, default=20)

@@ -190,7 +190,7 @@ class _BatchedVortex:
                  dtype: type = np.complex128):
         self.dtype = dtype
         self._buffers_key: tuple[int, int] | None = None
-        self._buffers: tuple[np.ndarray, np.ndarray, np.ndarray] = ()  # type: ignore[assignment]
+        self._buffers: tuple[np.ndarray, ...] = ()
         p0 = vortices[0].props[0]
         self.cut = tuple(p0.cutout)
         self.pad_shape = tuple(int(v) for v in p0.internal_grid.shape)
@@ -214,7 +214,7 @@ class _BatchedVortex:
                                 np.conj(m1).T.astype(dtype), np.conj(m2).T.astype(dtype),
                                 [mk.astype(dtype) for mk in masks]))
 
-    def _work(self, m: int, n_rows: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _work(self, m: int, n_rows: int) -> tuple[np.ndarray, ...]:
         """Work arrays of a batch of m, kept between calls (a fresh 8-40 MB array is
         page-faulted in anew each time).  The two transformed along y have their rows padded
         by _ROW_PAD elements: a 4 KiB row stride maps a column's elements onto a few cache sets

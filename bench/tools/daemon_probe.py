@@ -1,7 +1,7 @@
 """Run qacitsd with probes of its own latency: event-loop lag, GC pauses, memory by frame.
 
-bench/soak.py starts the daemon as `python bench/daemon_probe.py [--tracemalloc] PROBE_JSON
-<qacitsd.app arguments>` when asked to (--probe).  The probes:
+bench/soak.py starts the daemon as `python bench/tools/daemon_probe.py [--tracemalloc]
+PROBE_JSON <qacitsd.app arguments>` when asked to (--probe).  The probes:
 
 * loop lag: a thread asks the event loop every 2 ms to run a callback and records how late it
   ran — what a `status` request arriving then waits before its handler starts;
