@@ -28,6 +28,7 @@ _MAX_PER_COADD_DRAWS = 20_000_000
 # 1/√10⁴ = 0.01, and its law within 10⁻³ of the Poisson's at every quantile (the read noise
 # narrows that further).  Fewer e⁻ (dead pixels, the shortest frames) are drawn from Poisson.
 _NORMAL_MIN_E = 1.0e4
+_EXACT_CHUNK = 1 << 18   # pixels read exactly at a time (a frame full of them: bounded memory)
 _C_CGS = 2.99792458e10  # cm / s
 
 
@@ -325,28 +326,43 @@ class Detector:
         exact = (lam < _NORMAL_MIN_E / n) | (lam > self._lam_linear_e)
         if np.any(exact):
             idx = np.flatnonzero(exact)
-            flat = out.reshape(-1)
-            flat[idx] = self._read_exact(lam.reshape(-1)[idx], n, z.reshape(-1)[idx], rn_dn,
-                                         rng)
+            del exact
+            lam_x = lam.reshape(-1)[idx]
+            del lam
+            hi, lo = self._bounds_dn(lam_x)
+            # near saturation some coadds clip, others not: coadd by coadd unless that makes
+            # more than _MAX_PER_COADD_DRAWS draws in the frame (then their normal limit)
+            per_coadd = n * int(np.count_nonzero((hi > self._x_clip) & (lo <= self._x_clip))) \
+                <= _MAX_PER_COADD_DRAWS
+            del hi, lo
+            flat, zf = out.reshape(-1), z.reshape(-1)
+            for i in range(0, idx.size, _EXACT_CHUNK):   # bounded memory, however many
+                part = idx[i:i + _EXACT_CHUNK]
+                flat[part] = self._read_exact(lam_x[i:i + _EXACT_CHUNK], n, zf[part], rn_dn,
+                                              rng, per_coadd=per_coadd)
         return out
 
+    def _bounds_dn(self, lam_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-coadd mean ± 5σ (DN) of a per-coadd mean charge lam_e (e⁻)."""
+        g = self.config.gain_e_per_dn
+        spread = 5.0 * np.sqrt(lam_e)
+        return (lam_e + spread) / g, np.subtract(lam_e, spread, out=spread) / g
+
     def _read_exact(self, lam_e: np.ndarray, n: int, z: np.ndarray, rn_dn: float,
-                    rng: np.random.Generator) -> np.ndarray:
+                    rng: np.random.Generator, *, per_coadd: bool = True) -> np.ndarray:
         """Sum over n coadds (DN) of pixels of per-coadd mean charge lam_e, read exactly.
 
         Per coadd the charge is Poisson(lam_e), bent by the non-linearity and clipped at
         saturation; read noise rn_dn per coadd (z: their standard normals).  Pixels linear in
         every coadd: one Poisson draw of the summed mean.  Between x_lin and saturation the
         non-linearity is applied to the coadd-mean level of that draw (error of order
-        δ·var/(sat·x), negligible).  Pixels that may clip in some coadds: coadd by coadd (or
-        their normal limit when that would be too many draws); saturated in every coadd:
-        n·saturation_dn.
+        δ·var/(sat·x), negligible).  Pixels that may clip in some coadds: coadd by coadd if
+        per_coadd, else their normal limit (_sum_of_clipped_coadds); saturated in every
+        coadd: n·saturation_dn.
         """
         c = self.config
         g = c.gain_e_per_dn
-        spread = 5.0 * np.sqrt(lam_e)
-        hi = (lam_e + spread) / g            # mean + 5σ per coadd, DN
-        lo = (lam_e - spread) / g
+        hi, lo = self._bounds_dn(lam_e)
         out = rng.poisson(lam_e * n).astype(np.float64)
         out /= g
         bent = hi > c.linear_limit_dn
@@ -355,9 +371,9 @@ class Detector:
         edge = np.flatnonzero((hi > self._x_clip) & (lo <= self._x_clip))
         if edge.size:
             lam_edge = lam_e[edge]
-            if n * edge.size <= _MAX_PER_COADD_DRAWS:
-                # near saturation: some coadds clip, others not — draw them one by one
-                # (in chunks of ≈ 4 M draws, so a frame full of such pixels stays in memory)
+            if per_coadd:
+                # draw them one by one (in chunks of ≈ 4 M draws, so that a frame full of
+                # such pixels stays in memory)
                 chunk = max(1, 4_000_000 // n)
                 for i in range(0, edge.size, chunk):
                     lam = lam_edge[i:i + chunk]

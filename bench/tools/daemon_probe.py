@@ -7,7 +7,7 @@ PROBE_JSON <qacitsd.app arguments>` when asked to (--probe).  The probes:
   ran — what a `status` request arriving then waits before its handler starts;
 * GC pauses: gc.callbacks times every collection, by generation;
 * memory (--tracemalloc, which slows every allocation: not for latency figures): tracemalloc
-  is started (depth 25); SIGUSR1 writes a snapshot next to PROBE_JSON (`<PROBE_JSON
+  is started (4 frames deep); SIGUSR1 writes a snapshot next to PROBE_JSON (`<PROBE_JSON
   stem>.snap<N>`), for a diff between two frames of a long run.
 
 SIGUSR2 restarts the lag and GC statistics (the soak sends it when science begins: start-up,
@@ -96,7 +96,7 @@ def main() -> None:
     trace = args[:1] == ["--tracemalloc"]
     if trace:
         args = args[1:]
-        tracemalloc.start(25)
+        tracemalloc.start(4)   # sites and their callers: deeper tracebacks slow it far more
         signal.signal(signal.SIGUSR1, lambda *_: probe.snapshot())
     probe = _Probe(Path(args[0]))
     gc.callbacks.append(probe.on_gc)
