@@ -265,6 +265,7 @@ class AOResiduals(_FromDict):
         n_mask = self._mask_idx.size
         expected_var = 0.5 * float(np.sum(psd * (1.0 - proj / n_mask)))
         self._amp = (amp * math.sqrt(self.sigma2_rad2 / expected_var)).astype(np.float32)
+        self._amp_over_sqrt2 = self._amp / np.float32(math.sqrt(2.0))
         # Lattice spacing so the correlation is 1/e at the coherence time.
         self._spacing_s = self.coherence_time_s / _LAG_1E
         self._variance_map: np.ndarray | None = None
@@ -316,10 +317,19 @@ class AOResiduals(_FromDict):
         if pair is None:
             rng = _rng(self.seed, _TAG_AO, 0, k // 2)
             n = self.pupil_px
-            w = rng.standard_normal((2, n, n), dtype=np.float32)
-            w = (w[0] + 1j * w[1]).astype(np.complex64) * (self._amp / math.sqrt(2.0))
+            # Complex white noise of unit variance per part, by Box–Muller: a Rayleigh modulus
+            # and a uniform phase (float32: 3× faster than numpy's normals, ≈ 15 ms a science
+            # frame; its tail, cut at 5.8σ, is summed away by the FFT below).
+            u = rng.random((2, n, n), dtype=np.float32)
+            modulus = np.sqrt(np.float32(-2.0) * np.log1p(-u[0]))
+            modulus *= self._amp_over_sqrt2
+            phase = u[1]
+            phase *= np.float32(2.0 * math.pi)
+            w = np.empty((n, n), dtype=np.complex64)
+            np.multiply(modulus, np.cos(phase), out=w.real)
+            np.multiply(modulus, np.sin(phase), out=w.imag)
             # Real and imaginary parts of one complex FFT are two independent real screens.
-            z = scipy.fft.fft2(w, workers=1)
+            z = scipy.fft.fft2(w, workers=1, overwrite_x=True)
             pair = (np.ascontiguousarray(z.real), np.ascontiguousarray(z.imag))
             self._cache[key] = pair
             while len(self._cache) > self._cache_size:

@@ -303,13 +303,14 @@ def test_the_lifetime_is_the_integral_time_scale_that_sets_averaging():
     assert ao.lifetime_s == pytest.approx(tau, rel=1e-9)
 
 
-def test_the_analytic_phase_variance_map_matches_the_screens(ao128, independent_screens):
+def test_the_analytic_phase_variance_map_matches_the_screens(ao128):
     var = ao128.phase_variance_map()
     m = ao128.pupil_mask
-    emp = (independent_screens**2).mean(axis=0)
+    # 1 000 independent screens: the radial profile's Monte Carlo error is then ≤ 0.9 % per
+    # ring (60 screens scatter it by 1.5-3.5 %, measured over seeds: 3 % was seed luck).
+    emp = np.mean([ao128.screen_at(float(t)) ** 2 for t in range(1000)], axis=0)
     assert var[m].mean() == pytest.approx(-math.log(0.87), rel=1e-6)
-    # Pixel by pixel within the Monte Carlo error of 60 screens (≈ √(2/60) ≈ 18 %), and the
-    # radial profile (edge larger than centre after the tip-tilt removal) within 3 %.
+    # The radial profile (edge larger than centre after the tip-tilt removal) within 3 %.
     r = np.hypot(*np.indices(m.shape) - (m.shape[0] - 1) / 2)
     for lo, hi in ((0, 20), (20, 40), (40, 55), (55, 64)):
         sel = m & (r >= lo) & (r < hi)
