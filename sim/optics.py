@@ -229,14 +229,15 @@ class _BatchedVortex:
         page-faulted in anew each time).  The two transformed along y have their rows padded
         by _ROW_PAD elements: a 4 KiB row stride maps a column's elements onto a few cache sets
         and made those transforms ≈ 2× slower (measured); the numbers are the same."""
-        key = (m, n_rows)
-        if self._buffers_key != key:
+        # Sized for the largest batch yet: a smaller one (a frame's last) uses their first m.
+        key = self._buffers_key
+        if key is None or key[1] != n_rows or key[0] < m:
             ny, nx = self.pad_shape
             self._buffers = (np.zeros((m, n_rows, nx), dtype=self.dtype),
                              np.zeros((m, ny, nx + _ROW_PAD), dtype=self.dtype)[..., :nx],
                              np.empty((m, ny, nx + _ROW_PAD), dtype=self.dtype)[..., :nx])
-            self._buffers_key = key
-        return self._buffers
+            self._buffers_key = (m, n_rows)
+        return tuple(b[:m] for b in self._buffers)
 
     def forward(self, pupil: np.ndarray, rows: slice, cols: slice) -> list[np.ndarray]:
         """Lyot-plane fields (m, rows, cols) behind each handedness, before the Lyot stop."""
