@@ -72,9 +72,10 @@ _STAGES: list[tuple[Any, str, str]] = [
 
 
 class StageClock:
-    """Exclusive wall and CPU time (this thread's) per stage label, accumulated while the
-    wrapped functions run.  CPU time is less inflated by other work on a shared machine; wall
-    time is what counts for stages that wait (the archive's fsyncs, the socket transfer)."""
+    """Exclusive wall and CPU time (the process's) per stage label, accumulated while the
+    wrapped functions run (all threads: the archive writes in a worker thread, the socket's
+    I/O thread moves the frame).  CPU time is less inflated by other work on a shared
+    machine; wall time is what counts for stages that wait (the fsyncs, the transfer)."""
 
     def __init__(self) -> None:
         self.totals: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])
@@ -89,11 +90,11 @@ class StageClock:
         """fn, its time charged to label less the time of the stages it calls."""
         def timed(*args: Any, **kwargs: Any) -> Any:
             self._stack.append([0.0, 0.0])
-            wall0, cpu0 = time.perf_counter(), time.thread_time()
+            wall0, cpu0 = time.perf_counter(), time.process_time()
             try:
                 return fn(*args, **kwargs)
             finally:
-                wall, cpu = time.perf_counter() - wall0, time.thread_time() - cpu0
+                wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
                 children = self._stack.pop()
                 self._add(label, wall - children[0], cpu - children[1])
                 if self._stack:
@@ -104,11 +105,11 @@ class StageClock:
     @contextmanager
     def stage(self, label: str) -> Iterator[None]:
         """Time a block as one stage."""
-        wall0, cpu0 = time.perf_counter(), time.thread_time()
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
-            self._add(label, time.perf_counter() - wall0, time.thread_time() - cpu0)
+            self._add(label, time.perf_counter() - wall0, time.process_time() - cpu0)
 
 
 @contextmanager
@@ -174,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for i in range(args.frames + 1):
             clock.totals.clear()
-            wall0, cpu0 = time.perf_counter(), time.thread_time()
+            wall0, cpu0 = time.perf_counter(), time.process_time()
             with instrumented(clock):
                 exposure = world.expose(t, s)
             with clock.stage("serialisation: encode, loopback transfer, decode"):
@@ -208,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
             with clock.stage("daemon: telemetry message"):
                 encode_event(f"{events.TELEMETRY_PREFIX}frame.", dict(data), seq=i)
             totals = {k: tuple(v) for k, v in clock.totals.items()}
-            totals["whole frame"] = (time.perf_counter() - wall0, time.thread_time() - cpu0)
+            totals["whole frame"] = (time.perf_counter() - wall0, time.process_time() - cpu0)
             if i > 0:   # the first frame builds the simulator's caches
                 per_frame.append(totals)
             t += exposure.duration_s
