@@ -16,8 +16,8 @@ frame (target ≤ 1), a least-squares slope over the frames after warm-up.  Warm
 memory of request ids (instruments.wire.DEFAULT_ID_MEMORY ids, ≈ 4 MB): that fill, at ≈ 250
 bytes a request, is what an unbounded-looking growth of ≈ 20 KB a frame was in a short soak.
 --probe runs the daemon under bench/tools/daemon_probe.py: its event-loop lag and GC pauses go
-into the JSON (and with --tracemalloc, snapshots of its allocations at frames 100 and the last one
-but ten, diffed into the JSON's top growth sites; tracemalloc slows the daemon: no latency
+into the JSON (and with --tracemalloc, snapshots of its allocations 20 frames after warm-up and 10
+before the end, diffed into the JSON's top growth sites; tracemalloc slows the daemon: no latency
 figures then).  Writes bench/results/soak.json (or --out).
 """
 
@@ -139,7 +139,7 @@ async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         argv = [argv[0], str(PROBE), *(["--tracemalloc"] if args.tracemalloc else []),
                 str(probe_json), *argv[3:]]
     daemon = launch.start("qacitsd", argv, work / "qacitsd.log")
-    snapshot_at = {WARMUP_FRAMES, max(WARMUP_FRAMES + 1, n_frames - 10)}
+    snapshot_at: list[int] = []   # the science frames of the tracemalloc snapshots
     control = DaemonClient(daemon.ready["command"], token="soak@localhost/control",
                            timeout_s=30.0, telemetry_endpoint=daemon.ready["telemetry"])
     stop = asyncio.Event()
@@ -177,10 +177,15 @@ async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                 if topic == "frame" and data.get("kind") == "science":
                     science_t_s.append(float(data.get("t_s") or math.nan))
                     k = int(data.get("index") or 0)
-                    if args.tracemalloc and k in snapshot_at:
-                        os.kill(daemon.pid, signal.SIGUSR1)
                     if len(times_ms) < DEFAULT_ID_MEMORY:
                         id_memory_full_at = k + 1
+                    # snapshots: once warmed up (20 frames past the later of frame 100 and
+                    # the id memory's fill), and 10 frames before the end
+                    first = max(WARMUP_FRAMES, id_memory_full_at) + 20
+                    if args.tracemalloc and ((k == first and not snapshot_at)
+                                             or (k == n_frames - 10 and snapshot_at)):
+                        snapshot_at.append(k)
+                        os.kill(daemon.pid, signal.SIGUSR1)
                     if (args.wall_limit and not stopping
                             and time.monotonic() - wall0 > args.wall_limit):
                         stopping = True
@@ -227,7 +232,7 @@ async def soak(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         snaps = sorted(work.glob("probe.snap*"))
         if len(snaps) >= 2:
             extra["tracemalloc_top_growth"] = top_growth(snaps[0], snaps[-1])
-            extra["tracemalloc_frames"] = sorted(snapshot_at)
+            extra["tracemalloc_frames"] = snapshot_at
     return {
         "frames_lost": done - science_files,
         "command_errors": len(errors),
