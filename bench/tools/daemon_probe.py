@@ -3,8 +3,9 @@
 bench/soak.py starts the daemon as `python bench/tools/daemon_probe.py [--tracemalloc]
 PROBE_JSON <qacitsd.app arguments>` when asked to (--probe).  The probes:
 
-* loop lag: a thread asks the event loop every 2 ms to run a callback and records how late it
-  ran — what a `status` request arriving then waits before its handler starts;
+* loop lag: a thread asks the event loop, 2 ms after its previous sample ran, to run a
+  callback and records how late it ran — what a `status` request arriving then waits before
+  its handler starts;
 * GC pauses: gc.callbacks times every collection, by generation;
 * memory (--tracemalloc, which slows every allocation: not for latency figures): tracemalloc
   is started (4 frames deep); SIGUSR1 writes a snapshot next to PROBE_JSON (`<PROBE_JSON
@@ -51,23 +52,27 @@ class _Probe:
                 (time.perf_counter() - self._gc_start) * 1e3)
 
     def lag_thread(self) -> None:
+        ran = threading.Event()
         while True:
             time.sleep(LAG_PERIOD_S)
             loop = self._loop
             if loop is None or loop.is_closed():
                 continue
             sent = time.perf_counter()
+            ran.clear()
             try:
-                loop.call_soon_threadsafe(self._late, sent)
+                loop.call_soon_threadsafe(self._late, sent, ran)
             except RuntimeError:   # the loop closed meanwhile
                 return
+            ran.wait(5.0)   # one sample in flight: a slow loop is not also flooded by them
 
     def reset(self) -> None:
         self.lags_ms = []
         self.gc_ms = {0: [], 1: [], 2: []}
 
-    def _late(self, sent: float) -> None:
+    def _late(self, sent: float, ran: threading.Event) -> None:
         self.lags_ms.append((time.perf_counter() - sent) * 1e3)
+        ran.set()
 
     def snapshot(self) -> None:
         self._snapshots += 1
