@@ -43,3 +43,60 @@ def test_a_tty_gets_a_console_rendering() -> None:
     assert "ready" in text and "port=5570" in text
     assert not text.lstrip().startswith("{")
     logs.configure_logging("info")   # back to JSON on stderr for the other tests
+
+
+def test_every_string_of_a_line_is_cut_to_512_characters() -> None:
+    out = io.StringIO()
+    logs.configure_logging("info", out)
+    big = "x" * 1_000_000
+    logs.get_logger("t").warning("abort_requested", reason=big, params={big: [big, {"k": big}]},
+                                 **{big: 1})
+    line = out.getvalue()
+    assert len(line) < 4 * logs.MAX_STRING_CHARS + 1000, len(line)
+    event = json.loads(line)
+    assert event["reason"].startswith("x" * logs.MAX_STRING_CHARS)
+    assert event["reason"].endswith(f"(+{1_000_000 - logs.MAX_STRING_CHARS} chars)")
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_marked_events_pass_a_burst_then_are_counted_and_reported() -> None:
+    out, clock = io.StringIO(), _Clock()
+    limiter = logs.RateLimiter(window_s=10.0, burst=10, clock=clock)
+    logs.configure_logging("info", out, limiter=limiter)
+    log = logs.get_logger("t")
+    for i in range(1000):
+        log.warning("curve_denied", n=i, rate_limit=True)
+        log.info("unmarked", n=i)      # never limited
+    lines = [json.loads(x) for x in out.getvalue().splitlines()]
+    denied = [e for e in lines if e["event"] == "curve_denied"]
+    assert [e["n"] for e in denied] == list(range(10))
+    assert sum(e["event"] == "unmarked" for e in lines) == 1000
+    assert all("rate_limit" not in e for e in lines)
+    clock.now = 10.5
+    assert limiter.flush() == 1
+    report = json.loads(out.getvalue().splitlines()[-1])
+    assert report["event"] == "log_suppressed"
+    assert report["suppressed_event"] == "curve_denied" and report["suppressed"] == 990
+    assert report["passed"] == 10
+    # a new window lets a burst through again
+    log.warning("curve_denied", n=1000, rate_limit=True)
+    assert json.loads(out.getvalue().splitlines()[-1])["n"] == 1000
+    logs.configure_logging("info", limiter=logs.RateLimiter())
+
+
+def test_the_limiter_tracks_a_bounded_number_of_keys() -> None:
+    out, clock = io.StringIO(), _Clock()
+    limiter = logs.RateLimiter(window_s=10.0, burst=1, max_keys=4, clock=clock)
+    logs.configure_logging("info", out, limiter=limiter)
+    for i in range(1000):   # a peer that picks a new key each time shares one window
+        logs.get_logger("t").warning("refused", rate_limit=f"key-{i}")
+    assert len(out.getvalue().splitlines()) == 4 + 1
+    assert len(limiter._windows) == 5
+    logs.configure_logging("info", limiter=logs.RateLimiter())
