@@ -70,6 +70,9 @@ MAX_ARRAY_ELEMENTS = 2**40
 # (a repr doubles every backslash), and a reply must stay well inside the 1 MiB header limit
 # of every client, or the client drops it and never learns why it was refused.
 MAX_ERROR_MESSAGE_CHARS = 8192
+# A peer must finish the ZMTP greeting (and the CURVE handshake) within this, or be dropped:
+# an anonymous client can hold an accepted connection, and its file descriptor, this long.
+HANDSHAKE_IVL_MS = 2000
 
 # error codes of final replies (docs/protocol.md lists them)
 BAD_MESSAGE = "bad_message"
@@ -228,6 +231,28 @@ ENDPOINT_SCHEMES = ("tcp://", "ipc://", "inproc://")
 def is_endpoint(value: object) -> bool:
     """Whether `value` is a string naming one of ENDPOINT_SCHEMES' transports."""
     return isinstance(value, str) and value.startswith(ENDPOINT_SCHEMES)
+
+
+_LOOPBACK_HOSTS = frozenset({"localhost", "lo", "[::1]", "::1"})
+
+
+def is_local_endpoint(endpoint: str) -> bool:
+    """Whether only this machine can reach `endpoint`: tcp on a loopback address (127.x,
+    ::1, localhost, the `lo` interface), ipc on a path (the filesystem's permissions decide
+    who connects; an abstract `ipc://@name` has none) or inproc."""
+    if endpoint.startswith("inproc://"):
+        return True
+    if endpoint.startswith("ipc://"):
+        return not endpoint[len("ipc://"):].startswith("@")
+    if not endpoint.startswith("tcp://"):
+        return False
+    where = endpoint[len("tcp://"):]
+    # a connect endpoint may name a source ("tcp://src;dst"): the bound side is what counts
+    where = where.rsplit(";", 1)[-1]
+    host = where.rsplit(":", 1)[0] if ":" in where else where
+    if host in _LOOPBACK_HOSTS:
+        return True
+    return re.fullmatch(r"127(\.\d{1,3}){3}", host) is not None
 
 
 def new_request_id() -> str:
@@ -595,8 +620,12 @@ def has_input(sock: zmq.Socket[Any]) -> bool:
 
 
 def configure_socket(sock: zmq.Socket[Any], *, max_message_bytes: int, hwm: int) -> None:
-    """Finite limits on every socket: max inbound frame size, high-water marks, no linger."""
+    """Finite limits on every socket: max inbound frame size, high-water marks, no linger, and
+    a short handshake: a peer that has not completed the ZMTP (and CURVE) handshake within
+    HANDSHAKE_IVL_MS is dropped, so a connection that never speaks holds its file descriptor
+    for 2 s, not libzmq's default 30 s."""
     sock.setsockopt(zmq.MAXMSGSIZE, int(max_message_bytes))
     sock.setsockopt(zmq.SNDHWM, int(hwm))
     sock.setsockopt(zmq.RCVHWM, int(hwm))
     sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.HANDSHAKE_IVL, HANDSHAKE_IVL_MS)

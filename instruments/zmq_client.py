@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -34,6 +35,8 @@ from instruments.wire import (
 from instruments.zmq_curve import CurveClient
 from qacitsd.runtime.logs import get_logger
 
+# Out of descriptors for a new socket: the send is tried again after this pause.
+_NO_SOCKET_PAUSE_S = 0.05
 # An ack's eta_s pushes the reply's deadline back by at most this much: a server's guess of a
 # day or more (a bug, or a hostile peer) must not make a call wait for ever.
 MAX_ETA_S = 86_400.0
@@ -105,10 +108,14 @@ class RequestClient:
             loop = asyncio.get_running_loop()
             # a plain socket even from a zmq.asyncio context: we drive it without futures
             sock: zmq.Socket[Any] = zmq.Socket(self.context, zmq.DEALER)
-            configure_socket(sock, max_message_bytes=self.max_message_bytes, hwm=self.hwm)
-            if self.curve is not None:
-                self.curve.apply(sock)
-            sock.connect(self.endpoint)
+            try:
+                configure_socket(sock, max_message_bytes=self.max_message_bytes, hwm=self.hwm)
+                if self.curve is not None:
+                    self.curve.apply(sock)
+                sock.connect(self.endpoint)
+            except BaseException:
+                sock.close(0)
+                raise
             self._socket, self._loop = sock, loop
             self._fd = int(sock.getsockopt(zmq.FD))
             loop.add_reader(self._fd, self._on_events)
@@ -167,8 +174,15 @@ class RequestClient:
             pending.reply.set_result((header, array))
 
     def _send(self, frames: list[Part]) -> bool:
-        """One non-blocking send; False at the high-water mark."""
-        sock = self._ensure()
+        """One non-blocking send; False at the high-water mark, or while the process is out of
+        file descriptors for a new socket (a passing state: the caller waits and tries again)."""
+        try:
+            sock = self._ensure()
+        except zmq.ZMQError as exc:
+            if exc.errno not in (errno.EMFILE, errno.ENFILE):
+                raise
+            self.log.warning("socket_out_of_descriptors", error=str(exc), rate_limit=True)
+            return False
         try:
             send_parts(sock, frames)
         except zmq.Again:
@@ -185,6 +199,9 @@ class RequestClient:
             remaining = deadline - loop.time()
             if remaining <= 0:
                 return False
+            if self._socket is None:   # no socket could be made: try again shortly
+                await asyncio.sleep(min(_NO_SOCKET_PAUSE_S, remaining))
+                continue
             room = loop.create_future()
             self._writable.append(room)
             with contextlib.suppress(TimeoutError):

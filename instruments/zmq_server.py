@@ -50,6 +50,7 @@ from instruments.wire import (
     validation_summary,
 )
 from instruments.zmq_curve import KeyPair, curve_server
+from instruments.zmq_guard import ConnectionGuard, FdBudget
 from qacitsd.runtime.logs import get_logger
 
 
@@ -71,6 +72,13 @@ class ServerRequest:
     args: dict[str, Any]
     array: np.ndarray | None = None
     token: str | None = None
+    # who the CURVE handshake proved the peer to be (the ZAP User-Id: the name of its key);
+    # None on a socket without CURVE
+    user_id: str | None = None
+
+
+# A request whose peer the `authorize` hook refuses (a CURVE key revoked since its handshake)
+UNAUTHORIZED = "unauthorized"
 
 
 @dataclass
@@ -139,6 +147,9 @@ class RequestServer:
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES,
         boot_id: str | None = None,
+        authorize: Callable[[str | None], bool] | None = None,
+        guard: bool = True,
+        fd_budget: FdBudget | None = None,
     ) -> None:
         self.socket = socket
         # a plain (blocking-API) view on the same libzmq socket: the caller keeps ownership
@@ -156,6 +167,12 @@ class RequestServer:
         self.boot_id = boot_id or new_request_id()   # a UUID4: never repeats across starts
         self.max_message_bytes = max_message_bytes
         self.max_header_bytes = max_header_bytes
+        # re-asked at every request with the peer's User-Id: a key revoked after its handshake
+        # is refused from its next request on (its connection stays, its requests do not)
+        self.authorize = authorize
+        self._guarded = guard
+        self._fd_budget = fd_budget
+        self.guard: ConnectionGuard | None = None
         self.endpoint = socket.getsockopt_string(zmq.LAST_ENDPOINT) if socket else ""
         self.drop_replies: Counter[str] = Counter()   # fault injection: lose N final replies
         self.runs: Counter[str] = Counter()           # handler invocations per command
@@ -218,6 +235,13 @@ class RequestServer:
         self._loop = loop
         self._fd = int(self._sock.getsockopt(zmq.FD))
         loop.add_reader(self._fd, self._drain)
+        if self._guarded and self.guard is None:
+            try:
+                self.guard = ConnectionGuard(self.socket, name=self.name,
+                                             budget=self._fd_budget, log=self.log)
+                self.guard.start()
+            except (zmq.ZMQError, OSError) as exc:   # serve unguarded rather than not at all
+                self.log.error("connection_guard_failed", error=str(exc))
         try:
             # messages queued before we watched the FD raise no new edge; drain them from a
             # loop callback, like every other pass, so a handler's first step never runs
@@ -234,6 +258,9 @@ class RequestServer:
         if self._loop is not None and self._fd >= 0 and not self._loop.is_closed():
             self._loop.remove_reader(self._fd)
         self._fd = -1
+        if self.guard is not None:
+            self.guard.close()
+            self.guard = None
 
     async def close(self) -> None:
         """Cancel running work and close the socket."""
@@ -291,7 +318,9 @@ class RequestServer:
             self._schedule_drain()
 
     def _error(self, envelope: list[bytes], rid: str | None, code: str, message: str) -> None:
-        self.log.warning("request_rejected", request_id=rid, code=code, reason=message)
+        # a peer can send refused messages at will: a burst is logged, the rest counted
+        self.log.warning("request_rejected", request_id=rid, code=code, reason=message,
+                         rate_limit=True)
         self._send(envelope, encode_error(rid, code, message, boot_id=self.boot_id))
 
     def _dispatch(self, frames: list[zmq.Frame]) -> None:
@@ -300,7 +329,12 @@ class RequestServer:
         n_env = 2 if len(frames) > 1 and len(frames[1]) == 0 else 1
         envelope = [f.bytes for f in frames[:n_env]]
         body = frames[n_env:]
+        user_id = _user_id(frames[0]) if self.authorize is not None else None
         try:
+            if self.authorize is not None and not self.authorize(user_id):
+                self._error(envelope, _rid_guess(body), UNAUTHORIZED,
+                            f"the key {user_id!r} is no longer allowed on {self.name}")
+                return
             total = sum(len(f) for f in body)
             if total > self.max_message_bytes:
                 self._error(envelope, _rid_guess(body), TOO_LARGE,
@@ -334,11 +368,11 @@ class RequestServer:
             except ProtocolError as exc:
                 self._error(envelope, req.id, exc.code, exc.message)
                 return
-            self._accept(envelope, req, array)
+            self._accept(envelope, req, array, user_id)
         except zmq.ZMQError as exc:
-            self.log.warning("send_failed", error=str(exc))
+            self.log.warning("send_failed", error=str(exc), rate_limit=True)
         except Exception as exc:  # a bug (or input we did not foresee) must not go unanswered
-            self.log.exception("dispatch_failed")
+            self.log.exception("dispatch_failed", rate_limit=True)
             with contextlib.suppress(Exception):
                 self._error(envelope, None, INTERNAL,
                             f"the server could not handle this message ({type(exc).__name__})")
@@ -357,7 +391,7 @@ class RequestServer:
         return True
 
     def _accept(self, envelope: list[bytes], req: RequestHeader,
-                array: np.ndarray | None) -> None:
+                array: np.ndarray | None, user_id: str | None = None) -> None:
         # most requests carry no arguments: their digest is the command (request_digest's rule)
         digest = request_digest(req.command, req.args) if req.args else req.command.encode()
         entry = self._memory.get(req.id)
@@ -365,7 +399,7 @@ class RequestServer:
             if self._conflict(envelope, req, digest, (entry.command, entry.digest)):
                 return
             self.log.info("request_repeated", request_id=req.id, command=req.command,
-                          finished=entry.reply is not None)
+                          finished=entry.reply is not None, rate_limit=True)
             if entry.reply is not None:
                 self._send(envelope, entry.reply)   # answered from memory
             else:
@@ -383,7 +417,7 @@ class RequestServer:
                         f"unknown command {req.command!r} for {self.name} (known: {known})")
             return
         sreq = ServerRequest(id=req.id, command=req.command, args=req.args, array=array,
-                             token=req.token)
+                             token=req.token, user_id=user_id)
         eta = None
         if command.eta_s is not None:
             with contextlib.suppress(Exception):
@@ -408,7 +442,7 @@ class RequestServer:
             try:
                 self._send(envelope, ack)
             except zmq.ZMQError as exc:
-                self.log.warning("send_failed", error=str(exc))
+                self.log.warning("send_failed", error=str(exc), rate_limit=True)
 
     async def _run(self, entry: _Entry, command: Command, req: ServerRequest) -> None:
         log = self.log
@@ -426,11 +460,12 @@ class RequestServer:
         except CommandError as exc:
             frames = encode_error(req.id, exc.code, exc.message, boot_id=boot)
             log.warning("request_failed", code=exc.code, reason=exc.message,
-                        request_id=req.id, command=req.command)
+                        request_id=req.id, command=req.command, rate_limit=True)
         except (ValueError, TypeError, ValidationError) as exc:
             msg = validation_summary(exc) if isinstance(exc, ValidationError) else str(exc)
             frames = encode_error(req.id, INVALID_ARGUMENT, msg, boot_id=boot)
-            log.warning("request_invalid", reason=msg, request_id=req.id, command=req.command)
+            log.warning("request_invalid", reason=msg, request_id=req.id, command=req.command,
+                        rate_limit=True)
         except Exception as exc:
             frames = encode_error(req.id, INTERNAL, f"{type(exc).__name__}: {exc}",
                                   boot_id=boot)
@@ -448,7 +483,7 @@ class RequestServer:
                     self._send(env, frames)
                 except zmq.ZMQError as exc:
                     log.warning("send_failed", error=str(exc), request_id=req.id,
-                                command=req.command)
+                                command=req.command, rate_limit=True)
         # bookkeeping after the send: the reply is what the peer is waiting for
         if self._memory.get(req.id) is entry:
             entry.nbytes = sum(_nbytes(f) for f in frames)
@@ -478,6 +513,15 @@ class RequestServer:
 
 
 _BATCH = 64   # messages handled per reader callback before yielding to other tasks
+
+
+def _user_id(frame: zmq.Frame) -> str | None:
+    """The ZAP User-Id libzmq attached to a received frame (None without CURVE)."""
+    try:
+        value = frame.get("User-Id")
+    except (zmq.ZMQError, AttributeError, TypeError):
+        return None
+    return value if isinstance(value, str) and value else None
 
 
 def _rid_guess(body: list[zmq.Frame]) -> str | None:
