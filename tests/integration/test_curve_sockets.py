@@ -90,5 +90,5 @@ def test_key_files_are_private_and_never_overwritten(tmp_path: Path) -> None:
     assert secret.read_bytes() == before
     with pytest.raises(CurveError, match="holds no secret"):
         load_keypair(public)
-    with pytest.raises(CurveError, match="plain file name"):
+    with pytest.raises(CurveError, match="identity of letters"):
         create_keypair(tmp_path / "k", "../evil")
