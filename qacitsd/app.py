@@ -16,6 +16,7 @@ import zmq.asyncio
 
 from instruments.camera import Camera
 from instruments.telescope import Telescope
+from instruments.wire import is_local_endpoint
 from instruments.zmq_curve import (
     CurveClient,
     CurveError,
@@ -23,6 +24,7 @@ from instruments.zmq_curve import (
     load_public_key,
     start_authenticator,
 )
+from instruments.zmq_guard import BindRefusedError, prepare_ipc, process_budget, raise_fd_limit
 from qacitsd import __version__
 from qacitsd.runtime.logs import configure_logging, get_logger
 from qacitsd.runtime.model_file import ModelFileError, load_model
@@ -147,10 +149,21 @@ async def run(settings: Settings) -> int:
         except CurveError as exc:
             sys.stderr.write(f"qacitsd: CURVE is on and cannot be set up: {exc}\n")
             return 1
+    try:
+        for endpoint in (settings.daemon.command_endpoint, settings.daemon.telemetry_endpoint):
+            prepare_ipc(endpoint, curve=auth.curve)
+    except BindRefusedError as exc:
+        sys.stderr.write(f"qacitsd: {exc}\n")
+        if authenticator is not None:
+            authenticator.stop()
+        return 1
+    _warn_about(settings, log)
     server = DaemonServer(engine, command_endpoint=settings.daemon.command_endpoint,
                           telemetry_endpoint=settings.daemon.telemetry_endpoint,
                           heartbeat_s=settings.daemon.heartbeat_s,
-                          lock_lease_s=settings.daemon.lock_lease_s, curve=keys)
+                          lock_lease_s=settings.daemon.lock_lease_s, curve=keys,
+                          allow=authenticator.allow if authenticator is not None else None,
+                          operators=auth.operators)
     engine.subscribers = [archive, server]
     notifier = Notifier.from_env()
     if notifier.enabled:   # a status snapshot per state change only when systemd listens
@@ -171,11 +184,12 @@ async def run(settings: Settings) -> int:
     serving = asyncio.create_task(server.serve(), name="qacitsd-serve")
     # Ready means bound and the instruments tried: a missing one is in `status`, not fatal.
     instruments = await engine.check_instruments(INSTRUMENT_CHECK_S)
+    budget = process_budget()
     ready: dict[str, Any] = {
         "event": "ready", "command": server.bound_command, "telemetry": server.bound_telemetry,
         "pid": os.getpid(), "data_root": str(Path(settings.daemon.data_root).resolve()),
         "instruments": {k: v.get("ok", False) for k, v in instruments.items()},
-        "curve": auth.curve,
+        "curve": auth.curve, "fd_limit": budget.limit, "fd_reserve": budget.reserve,
         "config": settings.source, "version": __version__}
     sys.stdout.write(json.dumps(ready) + "\n")
     sys.stdout.flush()
@@ -210,6 +224,28 @@ async def run(settings: Settings) -> int:
     return code
 
 
+def _warn_about(settings: Settings, log: Any) -> None:
+    """What start-up accepts but an operator should know (docs/security.md)."""
+    auth = settings.auth
+    if not auth.curve:
+        tcp = [e for e in (settings.daemon.command_endpoint, settings.daemon.telemetry_endpoint)
+               if e.startswith("tcp://")]
+        if tcp:
+            log.warning("unauthenticated_endpoint", endpoints=tcp,
+                        why="CURVE is off: every user of this machine can connect, command "
+                            "and fill the daemon's memory (use ipc:// or CURVE)")
+        if auth.operators:
+            log.warning("operators_without_curve", operators=list(auth.operators),
+                        why="without CURVE an operator's name is only what a client claims")
+    for name, section in (("camera", settings.camera), ("telescope", settings.telescope)):
+        if (section.driver == "zmq" and not section.server_public_key_file
+                and not is_local_endpoint(section.endpoint)):
+            log.warning("unauthenticated_instrument", instrument=name,
+                        endpoint=section.endpoint,
+                        why="no server_public_key_file: the link is neither authenticated "
+                            "nor encrypted")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `qacitsd`."""
     args = build_parser().parse_args(argv)
@@ -220,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     configure_logging(settings.daemon.log_level)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    raise_fd_limit()   # towards 65 536 within the hard limit; the guard keeps a reserve of it
     return asyncio.run(run(settings))
 
 

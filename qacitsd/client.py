@@ -36,6 +36,7 @@ from instruments.zmq_client import RequestClient
 from instruments.zmq_curve import SECRET_SUFFIX, CurveClient
 from qacitsd.events import TELEMETRY_PREFIX
 from qacitsd.runtime.logs import get_logger
+from qacitsd.runtime.paths import RuntimeDirError, private_dir, runtime_dir
 
 DEFAULT_TIMEOUT_S = 5.0
 
@@ -276,26 +277,52 @@ class DaemonClient:
 
 
 # --------------------------------------------------------------------------------------------
-# The client token: one per user@host, shared by every command of one observer
+# The client token: one per observer@host, shared by every command of one observer
+#
+# Without CURVE the daemon names a caller by what its token claims: `observer@host`, the
+# observer from $QACITS_OBSERVER (two people on one instrument account set it each), else
+# $USER, else the login name.  With CURVE it names the caller by its key, whatever the token
+# says.  The token lives in runtime_dir(): $XDG_RUNTIME_DIR/qacits/token, else
+# /tmp/qacits-<uid>/token (mode 0600 in a 0700 directory); an observer named by
+# $QACITS_OBSERVER has its own file, token.<observer>.
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]")
 _TOKEN = re.compile(r"[\x21-\x7e]{1,256}")   # printable ASCII, no spaces; the wire's 256 limit
 TOKEN_FILE = "token"
+OBSERVER_ENV = "QACITS_OBSERVER"
+# the daemon's identity pattern (qacitsd.core.lock.IDENTITY), for the observer's part
+_OBSERVER = re.compile(r"[A-Za-z0-9._-]{1,64}")
 
 
-def client_identity() -> str:
-    """Who this client is, as the daemon's lock reports it: "user@host"."""
+def client_identity(environ: Mapping[str, str] | None = None) -> str:
+    """Who this client is, as the daemon's lock reports it without CURVE: "observer@host"."""
     host = socket.gethostname() or "localhost"
-    return f"{user_name()}@{_SAFE.sub('_', host)[:128]}"
+    return f"{observer_name(environ)}@{_SAFE.sub('_', host)[:63] or 'localhost'}"
 
 
-def user_name() -> str:
-    """This user's login name (a file-name-safe one)."""
-    try:
-        user = pwd.getpwuid(os.getuid()).pw_name
-    except KeyError:   # a uid without a passwd entry (containers)
-        user = os.environ.get("USER") or f"uid{os.getuid()}"
-    return _SAFE.sub("_", user)[:64]
+def observer_name(environ: Mapping[str, str] | None = None) -> str:
+    """$QACITS_OBSERVER, else $USER, else the login name; TokenError when $QACITS_OBSERVER
+    holds anything but letters, digits and . _ - (a login name is made safe instead)."""
+    env = os.environ if environ is None else environ
+    named = env.get(OBSERVER_ENV, "")
+    if named:
+        if _OBSERVER.fullmatch(named) is None:
+            raise TokenError(f"${OBSERVER_ENV}={named[:64]!r}: an observer's name holds only "
+                             "letters, digits and . _ - (at most 64)")
+        return named
+    return user_name(env)
+
+
+def user_name(environ: Mapping[str, str] | None = None) -> str:
+    """This user's name: $USER, else the login name (made file-name-safe)."""
+    env = os.environ if environ is None else environ
+    user = env.get("USER", "")
+    if not user:
+        try:
+            user = pwd.getpwuid(os.getuid()).pw_name
+        except KeyError:   # a uid without a passwd entry (containers)
+            user = f"uid{os.getuid()}"
+    return _SAFE.sub("_", user)[:64] or f"uid{os.getuid()}"
 
 
 def curve_key_dir() -> Path:
@@ -315,27 +342,28 @@ def curve_key_path(environ: Mapping[str, str] | None = None) -> Path:
 
 def token_dir(environ: Mapping[str, str] | None = None) -> Path:
     """$XDG_RUNTIME_DIR/qacits when that is an absolute existing directory, else
-    /tmp/qacits-<uid>."""
-    env = os.environ if environ is None else environ
-    runtime = env.get("XDG_RUNTIME_DIR", "")
-    # the XDG spec: a relative value is to be ignored
-    if runtime and os.path.isabs(runtime) and os.path.isdir(runtime):
-        return Path(runtime) / "qacits"
-    return Path("/tmp") / f"qacits-{os.getuid()}"
+    /tmp/qacits-<uid> (runtime_dir(): the daemon's default ipc sockets are there too)."""
+    return runtime_dir(environ)
 
 
 def token_path(environ: Mapping[str, str] | None = None) -> Path:
-    """Where the client token is kept."""
-    return token_dir(environ) / TOKEN_FILE
+    """Where the client token is kept: `token`, or `token.<observer>` for $QACITS_OBSERVER."""
+    env = os.environ if environ is None else environ
+    name = TOKEN_FILE if not env.get(OBSERVER_ENV) else f"{TOKEN_FILE}.{observer_name(env)}"
+    return token_dir(env) / name
 
 
 def client_token(environ: Mapping[str, str] | None = None) -> str:
-    """This user@host's client token, created once (random) and kept in the runtime directory
-    (file mode 0600 in a 0700 directory); raises TokenError when that cannot be done safely."""
-    directory = token_dir(environ)
-    _private_dir(directory)
-    path = directory / TOKEN_FILE
-    prefix = client_identity() + "/"
+    """This observer@host's client token, created once (random) and kept in the runtime
+    directory (file mode 0600 in a 0700 directory); raises TokenError when that cannot be
+    done safely or the observer's name is not a valid one."""
+    path = token_path(environ)
+    directory = path.parent
+    try:
+        private_dir(directory)
+    except RuntimeDirError as exc:
+        raise TokenError(f"token directory {exc}") from None
+    prefix = client_identity(environ) + "/"
     existing = _read_token(path)
     if existing is not None and existing.startswith(prefix):
         return existing
@@ -345,24 +373,6 @@ def client_token(environ: Mapping[str, str] | None = None) -> str:
     if token is None:
         raise TokenError(f"client token {path} could not be written")
     return token
-
-
-def _private_dir(directory: Path) -> None:
-    """Create `directory` 0700, or check that the one there is ours and private."""
-    with contextlib.suppress(FileExistsError):
-        os.mkdir(directory, 0o700)
-    try:
-        st = os.lstat(directory)
-    except OSError as exc:
-        raise TokenError(f"token directory {directory}: {exc.strerror}") from exc
-    # in /tmp anyone may have made it first: refuse a symlink or someone else's directory
-    if not stat.S_ISDIR(st.st_mode):
-        raise TokenError(f"token directory {directory} is not a directory (a symlink?)")
-    if st.st_uid != os.getuid():
-        raise TokenError(f"token directory {directory} belongs to uid {st.st_uid}, "
-                         f"not to this user (uid {os.getuid()})")
-    if stat.S_IMODE(st.st_mode) != 0o700:
-        os.chmod(directory, 0o700)
 
 
 def _read_token(path: Path) -> str | None:
@@ -391,7 +401,7 @@ def _read_token(path: Path) -> str | None:
 
 def _publish(path: Path, token: str, *, replace: bool) -> None:
     """Write `token` to `path` atomically: readers see the whole token or none."""
-    tmp = path.with_name(f".{TOKEN_FILE}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC,
                  0o600)
     try:

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterable
 from typing import Any, TypeVar
 
 import zmq
@@ -20,16 +21,21 @@ from pydantic import (
 )
 
 from instruments.wire import INVALID_ARGUMENT, configure_socket, encode_event, send_parts
-from instruments.zmq_curve import KeyPair, curve_server
+from instruments.zmq_curve import AllowList, KeyPair, curve_server
+from instruments.zmq_guard import ConnectionGuard, FdBudget
 from instruments.zmq_server import Command, CommandError, RequestServer, ServerRequest
 from qacitsd import events
-from qacitsd.core.lock import ControlLock, LockedError, identity
-from qacitsd.runtime.logs import get_logger
+from qacitsd.core.lock import Caller, ControlLock, Grant, IdentityError, LockedError, caller
+from qacitsd.runtime.logs import flush_suppressed, get_logger
 from qacitsd.runtime.validation import problems
 from qacitsd.sequence import Engine, EngineError
 from qacitsd.settings import Float
 
 TELEMETRY_HWM = 1000
+# error codes of this server beyond the wire's and the engine's (docs/protocol.md)
+LOCKED = "locked"
+FORBIDDEN = "forbidden"
+UNIDENTIFIED = "<unidentified>"
 
 
 # --------------------------------------------------------------------------------------------
@@ -115,10 +121,22 @@ class DaemonServer:
     def __init__(self, engine: Engine, *, command_endpoint: str, telemetry_endpoint: str,
                  heartbeat_s: float = 1.0, context: zmq.asyncio.Context | None = None,
                  max_message_bytes: int = 1 << 20, hwm: int = 100,
-                 lock_lease_s: float = 600.0, curve: KeyPair | None = None) -> None:
+                 lock_lease_s: float = 600.0, curve: KeyPair | None = None,
+                 allow: AllowList | None = None, operators: Iterable[str] = (),
+                 fd_budget: FdBudget | None = None) -> None:
         self.engine = engine
         self.lock = ControlLock(lease_s=lock_lease_s)
         self.curve = curve
+        # CURVE's allow-list: every request's key is checked against it again (a key removed
+        # from the directory is refused from its next request), and a revocation drops the
+        # telemetry subscribers so that they handshake again
+        self.allow = allow
+        self.operators = frozenset(operators)   # who may `unlock --force` (identities)
+        self.fd_budget = fd_budget
+        self._pub_guard: ConnectionGuard | None = None
+        self._known_keys: frozenset[str] = frozenset()
+        # the net of the manual offsets since the last sequence began (safety.max_manual_sum_px)
+        self.manual_net_px = [0.0, 0.0]
         self.command_endpoint = command_endpoint
         self.telemetry_endpoint = telemetry_endpoint
         self.heartbeat_s = heartbeat_s
@@ -134,16 +152,47 @@ class DaemonServer:
         self._log = get_logger("qacitsd.server")
 
     # ------------------------------------------------------------------ handlers
-    def _control(self, req: ServerRequest) -> None:
-        """A control command: the caller takes (or renews) the lock, or is refused."""
+    def _caller(self, req: ServerRequest) -> Caller:
+        """Who sent `req`: its CURVE key's name, else its token's identity (invalid_argument
+        for a token that breaks the identity pattern)."""
         try:
-            self.lock.acquire(req.token, time.monotonic())
+            return caller(req.token, req.user_id)
+        except IdentityError as exc:
+            self._log.warning("identity_refused", command=req.command, request_id=req.id,
+                              reason=str(exc), rate_limit=True)
+            raise CommandError(INVALID_ARGUMENT, str(exc)) from None
+
+    def _name(self, req: ServerRequest) -> str:
+        """The caller's name for a log line or a reason, even when it is not a valid one."""
+        try:
+            return caller(req.token, req.user_id).name
+        except IdentityError:
+            return UNIDENTIFIED
+
+    def _control(self, req: ServerRequest) -> tuple[Caller, Grant]:
+        """A control command: the caller takes (or renews) the lock, or is refused.  The grant
+        goes back (`_undo`) when the command then fails: only success holds the lock."""
+        who = self._caller(req)
+        try:
+            grant = self.lock.acquire(who, time.monotonic())
         except LockedError as exc:
             self._log.warning("control_refused", command=req.command, request_id=req.id,
-                              client=identity(req.token), holder=exc.holder)
-            raise CommandError("locked", str(exc)) from None
-        self._log.info("command", command=req.command, request_id=req.id,
-                       client=identity(req.token))
+                              client=who.name, holder=exc.holder, rate_limit=True)
+            raise CommandError(LOCKED, str(exc)) from None
+        self._log.info("command", command=req.command, request_id=req.id, client=who.name,
+                       authenticated=who.authenticated, rate_limit="command")
+        return who, grant
+
+    async def _locked_call(self, req: ServerRequest,
+                           call: Callable[[Caller], Awaitable[dict[str, Any]]]
+                           ) -> dict[str, Any]:
+        """Run a control command under the lock; a failure gives the lock back as it was."""
+        who, grant = self._control(req)
+        try:
+            return await call(who)
+        except BaseException:
+            self.lock.rollback(grant)
+            raise
 
     def handlers(self) -> dict[str, Command]:
         """The command table."""
@@ -165,17 +214,21 @@ class DaemonServer:
 
         async def set_(req: ServerRequest) -> dict[str, Any]:
             values = _parse(SetArgs, req).params
-            self._control(req)
-            return _sync_call(lambda: e.set(values))
+
+            async def run(_who: Caller) -> dict[str, Any]:
+                return _sync_call(lambda: e.set(values))
+            return await self._locked_call(req, run)
 
         async def begin(req: ServerRequest, what: Callable[[dict[str, Any]],
                                                            Awaitable[dict[str, Any]]]
                         ) -> dict[str, Any]:
             params = _parse(ParamsArgs, req).params
-            self._control(req)
-            result = await _engine_call(what(params))
-            self.lock.sequence_started(req.token or "", time.monotonic())
-            return result
+
+            async def run(who: Caller) -> dict[str, Any]:
+                result = await _engine_call(what(params))
+                self.lock.sequence_started(who, time.monotonic())
+                return result
+            return await self._locked_call(req, run)
 
         async def start(req: ServerRequest) -> dict[str, Any]:
             return await begin(req, e.start)
@@ -188,46 +241,71 @@ class DaemonServer:
 
         async def pause(req: ServerRequest) -> dict[str, Any]:
             _parse(NoArgs, req)
-            self._control(req)
-            return await _engine_call(e.pause())
+            return await self._locked_call(req, lambda _who: _engine_call(e.pause()))
 
         async def resume(req: ServerRequest) -> dict[str, Any]:
             _parse(NoArgs, req)
-            self._control(req)
-            result = await _engine_call(e.resume())
-            if e.state.value == "optimizing":   # resumed after a fault: a sequence again
-                self.lock.sequence_started(req.token or "", time.monotonic())
-            return result
+
+            async def run(who: Caller) -> dict[str, Any]:
+                result = await _engine_call(e.resume())
+                if e.state.value == "optimizing":   # resumed after a fault: a sequence again
+                    self.lock.sequence_started(who, time.monotonic())
+                return result
+            return await self._locked_call(req, run)
 
         async def stop(req: ServerRequest) -> dict[str, Any]:
             _parse(NoArgs, req)
-            self._control(req)
-            return await _engine_call(e.stop())
+            return await self._locked_call(req, lambda _who: _engine_call(e.stop()))
 
         async def abort(req: ServerRequest) -> dict[str, Any]:
             reason = _parse(AbortArgs, req).reason
             # always accepted, whoever holds control: it only ever stops things
-            self._log.warning("abort_requested", request_id=req.id, client=identity(req.token),
-                              holder=identity(self.lock.holder(time.monotonic())),
-                              reason=reason)
-            return await _engine_call(e.abort(reason or f"aborted by {identity(req.token)}"))
+            name = self._name(req)
+            holder = self.lock.holder(time.monotonic())
+            self._log.warning("abort_requested", request_id=req.id, client=name,
+                              holder=holder.name if holder else None, reason=reason,
+                              rate_limit=True)
+            return await _engine_call(e.abort(reason or f"aborted by {name}"))
 
         async def offset(req: ServerRequest) -> dict[str, Any]:
             a = _parse(OffsetArgs, req)
-            self._control(req)
-            return await _engine_call(e.offset(a.dx_px, a.dy_px))
+
+            async def run(_who: Caller) -> dict[str, Any]:
+                self._check_manual_sum(a.dx_px, a.dy_px)
+                result = await _engine_call(e.offset(a.dx_px, a.dy_px))
+                self.manual_net_px[0] += a.dx_px
+                self.manual_net_px[1] += a.dy_px
+                return {**result, "manual_net_px": list(self.manual_net_px)}
+            return await self._locked_call(req, run)
 
         async def unlock(req: ServerRequest) -> dict[str, Any]:
             force = _parse(UnlockArgs, req).force
+            who = self._caller(req)
             now = time.monotonic()
             holder = self.lock.holder(now)
-            if holder not in (None, req.token) and not force:
-                raise CommandError("locked", f"locked by {identity(holder)}; unlock --force "
-                                             "takes control from them (it is logged)")
-            previous = self.lock.release()
-            self._log.warning("unlock", request_id=req.id, client=identity(req.token),
-                              previous=identity(previous) if previous else None, force=force)
-            return {"released": identity(previous) if previous else None}
+            if holder is None or holder.principal == who.principal:
+                previous = self.lock.release()
+                self._log.info("unlock", request_id=req.id, client=who.name,
+                               previous=previous.name if previous else None)
+                return {"released": previous.name if previous else None, "holder": None}
+            if not force:
+                raise CommandError(LOCKED, f"locked by {holder.name}; an operator's unlock "
+                                           "--force takes control from them (it is logged)")
+            if who.name not in self.operators:
+                self._log.warning("unlock_force_refused", request_id=req.id, client=who.name,
+                                  holder=holder.name, rate_limit=True)
+                raise CommandError(FORBIDDEN, (
+                    f"locked by {holder.name}; unlock --force is for the operators listed in "
+                    f"[auth] operators, and {who.name} is not one (abort is always accepted, "
+                    "and the lock ends with its holder's sequence or lease)"))
+            previous = self.lock.hand_over(who, now)
+            self._log.warning("lock_forced", request_id=req.id, operator=who.name,
+                              operator_authenticated=who.authenticated,
+                              previous=previous.name if previous else None,
+                              previous_authenticated=(previous.authenticated if previous
+                                                      else None),
+                              sequence=self.lock.sequence_running)
+            return {"released": previous.name if previous else None, "holder": who.name}
 
         return {
             "ping": Command(ping, immediate=True),
@@ -245,6 +323,17 @@ class DaemonServer:
             "unlock": Command(unlock),
         }
 
+    def _check_manual_sum(self, dx_px: float, dy_px: float) -> None:
+        """Refuse a manual offset that takes the net of them past safety.max_manual_sum_px."""
+        limit = self.engine.settings.safety.max_manual_sum_px
+        nx, ny = self.manual_net_px[0] + dx_px, self.manual_net_px[1] + dy_px
+        if max(abs(nx), abs(ny)) > limit:
+            raise CommandError("offset_refused", (
+                f"the manual offsets since the sequence began would add up to ({nx:+.2f}, "
+                f"{ny:+.2f}) px, beyond safety.max_manual_sum_px {limit:g} (now "
+                f"({self.manual_net_px[0]:+.2f}, {self.manual_net_px[1]:+.2f}) px; the next "
+                "sequence starts the count afresh)"))
+
     # ------------------------------------------------------------------ sockets
     def _socket(self, kind: int, endpoint: str, what: str, hwm: int) -> zmq.Socket[Any]:
         sock: zmq.Socket[Any] = zmq.Socket(self.context, kind)
@@ -261,8 +350,10 @@ class DaemonServer:
     def bind(self) -> None:
         """Bind both sockets (OSError naming the endpoint if one is taken)."""
         router = self._socket(zmq.ROUTER, self.command_endpoint, "commands", self.hwm)
+        authorize = self.allow.is_allowed if self.allow is not None else None
         self.requests = RequestServer(router, self.handlers(), name="qacitsd",
-                                      max_message_bytes=self.max_message_bytes)
+                                      max_message_bytes=self.max_message_bytes,
+                                      authorize=authorize, fd_budget=self.fd_budget)
         try:
             self.pub = self._socket(zmq.PUB, self.telemetry_endpoint, "telemetry",
                                     TELEMETRY_HWM)
@@ -283,6 +374,15 @@ class DaemonServer:
     async def serve(self) -> None:
         """Serve commands and the heartbeat until cancelled."""
         assert self.requests is not None
+        if self.pub is not None and self._pub_guard is None:
+            try:
+                self._pub_guard = ConnectionGuard(self.pub, name="telemetry",
+                                                  budget=self.fd_budget, log=self._log)
+                self._pub_guard.start()
+            except (zmq.ZMQError, OSError) as exc:
+                self._log.error("connection_guard_failed", socket="telemetry", error=str(exc))
+        if self.allow is not None:
+            self._known_keys = frozenset(self.allow.allowed_keys().values())
         self._tasks = [asyncio.create_task(self.requests.serve(), name="qacitsd-commands"),
                        asyncio.create_task(self._heartbeat(), name="qacitsd-heartbeat")]
         try:
@@ -297,6 +397,9 @@ class DaemonServer:
             t.cancel()
         if self.requests is not None:
             await self.requests.close()
+        if self._pub_guard is not None:
+            self._pub_guard.close()
+            self._pub_guard = None
         if self.pub is not None:
             self.pub.close(0)
             self.pub = None
@@ -306,6 +409,8 @@ class DaemonServer:
         """Publish an event as telemetry (the frame's pixels stay with the archive)."""
         if event.topic == events.SEQUENCE and event.data.get("event") == "end":
             self.lock.sequence_ended(time.monotonic())
+        elif event.topic == events.SEQUENCE and event.data.get("event") == "start":
+            self.manual_net_px = [0.0, 0.0]
         self.publish(event.topic, event.data)
 
     def publish(self, topic: str, data: Any) -> None:
@@ -325,4 +430,30 @@ class DaemonServer:
         while True:
             self.publish(events.HEARTBEAT, {"state": self.engine.state.value,
                                             "t_wall_s": time.time(), "pid": self.pid})
+            flush_suppressed()   # the counts of rate-limited log lines, once their window ends
+            self._check_revoked()
             await asyncio.sleep(self.heartbeat_s)
+
+    def _check_revoked(self) -> None:
+        """A key gone from the allow-list: its telemetry subscription ends (the socket is bound
+        again, so every subscriber handshakes afresh and only allowed keys come back), and the
+        lock it held is released.  Its command requests are refused by `authorize` already."""
+        if self.allow is None:
+            return
+        keys = frozenset(self.allow.allowed_keys().values())
+        revoked, self._known_keys = self._known_keys - keys, keys
+        if not revoked:
+            return
+        holder = self.lock.holder(time.monotonic())
+        if holder is not None and holder.authenticated and holder.name in revoked:
+            self.lock.release()
+            self._log.warning("lock_released_revoked", client=holder.name)
+        if self.pub is not None:
+            where = self.bound_telemetry
+            with contextlib.suppress(zmq.ZMQError):
+                self.pub.unbind(where)
+            try:
+                self.pub.bind(where)
+            except zmq.ZMQError as exc:
+                self._log.error("telemetry_rebind_failed", endpoint=where, error=str(exc))
+        self._log.warning("curve_sessions_dropped", clients=sorted(revoked))

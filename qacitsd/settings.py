@@ -22,15 +22,16 @@ from pydantic import (
 )
 
 from instruments.nirc2 import NOMINAL_VORTEX_CENTER_PX
-from instruments.wire import is_endpoint
+from instruments.wire import is_endpoint, is_local_endpoint
 from qacitsd.core.control import (
     CommandMatrix,
     HealthParams,
     OptimizationParams,
     PIParams,
 )
+from qacitsd.core.lock import IDENTITY
 from qacitsd.core.plate import Plate
-from qacitsd.runtime.paths import config_dir, resolve
+from qacitsd.runtime.paths import config_dir, expand_runtime, resolve
 from qacitsd.runtime.validation import format_validation_error, problems
 
 
@@ -181,11 +182,19 @@ class SequenceParams(_Strict):
 # The daemon's own settings
 
 
+# The default endpoints: ipc sockets in this user's private runtime directory (0700), so that
+# without CURVE no other user of the machine can connect at all (docs/security.md).
+DEFAULT_COMMAND_ENDPOINT = "ipc://{runtime_dir}/qacitsd-commands"
+DEFAULT_TELEMETRY_ENDPOINT = "ipc://{runtime_dir}/qacitsd-telemetry"
+
+
 class DaemonSection(_Strict):
     """Where the daemon listens and writes."""
 
-    command_endpoint: StrictStr = "tcp://127.0.0.1:5570"
-    telemetry_endpoint: StrictStr = "tcp://127.0.0.1:5571"
+    # {runtime_dir} is this user's runtime directory ($XDG_RUNTIME_DIR/qacits, else
+    # /tmp/qacits-<uid>): the daemon and `qacits` expand it alike
+    command_endpoint: StrictStr = Field(DEFAULT_COMMAND_ENDPOINT, validate_default=True)
+    telemetry_endpoint: StrictStr = Field(DEFAULT_TELEMETRY_ENDPOINT, validate_default=True)
     data_root: StrictStr = "data"           # relative to the working directory
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     heartbeat_s: Float = Field(1.0, gt=0.0, le=60.0)
@@ -195,7 +204,7 @@ class DaemonSection(_Strict):
     @field_validator("command_endpoint", "telemetry_endpoint")
     @classmethod
     def _zmq_scheme(cls, value: str) -> str:
-        return _endpoint(value)
+        return _endpoint(expand_runtime(value))
 
 
 class InstrumentSection(_Strict):
@@ -226,6 +235,18 @@ class AuthSection(_Strict):
     allowed_clients_dir: StrictStr = ""
     # the daemon's public key, for its clients (`qacits` reads the same config file)
     public_key_file: StrictStr = ""
+    # who may `unlock --force` (it hands them the lock): CURVE key names with CURVE on;
+    # without it, the `observer@host` names clients claim (no proof: docs/security.md)
+    operators: tuple[StrictStr, ...] = Field((), max_length=64)
+
+    @field_validator("operators")
+    @classmethod
+    def _identities(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        for name in value:
+            if IDENTITY.fullmatch(name) is None:
+                raise ValueError(f"{name[:64]!r} is not an identity (letters, digits and "
+                                 ". _ @ -, at most 128)")
+        return value
 
     @model_validator(mode="after")
     def _complete_when_on(self) -> AuthSection:
@@ -260,6 +281,8 @@ class SafetySection(_Strict):
     max_loop_sum_lod: Float = Field(2.0, gt=0.0, le=100.0)     # Σ loop corrections, net …
     loop_sum_window_s: Float = Field(1800.0, ge=0.0, le=86_400.0)   # … over this (0: since opt.)
     max_nod_px: Float = Field(1000.0, gt=0.0, le=10_000.0)     # configured sky nods
+    # the net of the manual offsets (`qacits offset`) since the last sequence began, per axis
+    max_manual_sum_px: Float = Field(128.0, gt=0.0, le=10_000.0)
 
 
 class Settings(_Strict):
@@ -278,6 +301,21 @@ class Settings(_Strict):
     @model_validator(mode="after")
     def _nods_within_safety(self) -> Settings:
         check_nods(self.sequence, self.safety)
+        return self
+
+    @model_validator(mode="after")
+    def _open_only_with_curve(self) -> Settings:
+        # without CURVE anyone who can connect controls the telescope and the daemon's memory:
+        # only this machine (loopback, an ipc path), never the network
+        if not self.auth.curve:
+            for key in ("command_endpoint", "telemetry_endpoint"):
+                endpoint = getattr(self.daemon, key)
+                if not is_local_endpoint(endpoint):
+                    raise ValueError(
+                        f"daemon.{key} {endpoint!r} can be reached from other machines (or, "
+                        "an abstract ipc://@ socket, by every local user), and [auth] curve "
+                        "is off: turn CURVE on (systemd/qacitsd.toml) or bind to 127.0.0.1 "
+                        "or an ipc:// path")
         return self
 
     @property

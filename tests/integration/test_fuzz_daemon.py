@@ -67,8 +67,8 @@ PARAMS_COMMANDS = {"set", "start", "calibrate", "calibrate_matrix"}
 NO_ARGS = {"ping", "status", "pause", "resume", "stop"}
 # error codes the daemon answers with (the wire's, the lock's and the engine's); `internal`
 # means a handler crashed, and is never among them
-CODES = WIRE_CODES | {"locked", "illegal_transition", "no_calibration", "offset_refused",
-                      "instrument", "aborted"}
+CODES = WIRE_CODES | {"locked", "forbidden", "illegal_transition", "no_calibration",
+                      "offset_refused", "instrument", "aborted"}
 DEFAULTS = flatten(SequenceParams())
 PARAM_KEYS = sorted(DEFAULTS)
 ALICE, BOB = "alice@lab/0001", "bob@lab/0002"
