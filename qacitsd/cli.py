@@ -112,6 +112,39 @@ def _planes(data: np.ndarray, path: str, what: str) -> np.ndarray:
     )
 
 
+# --------------------------------------------------------------------------------------------
+# What the daemon sends is printed with its control characters escaped: a reason, a name or a
+# parameter another client (or a compromised instrument) sent must not drive this terminal
+# (clear the screen, move the cursor, rewrite a line) or forge a line of output.
+# C0 and C1 controls, DEL, and the invisible format characters that reorder or hide text.
+_UNPRINTABLE = re.compile(r"[\x00-\x1f\x7f-\x9f\u200b-\u200f\u2028-\u202e\u2060-\u2069\ufeff]")
+# the same outside C0, which JSON escapes itself
+_UNPRINTABLE_IN_JSON = re.compile(r"[\x7f-\x9f\u200b-\u200f\u2028-\u202e\u2060-\u2069\ufeff]")
+
+
+def _escape(match: re.Match[str]) -> str:
+    code = ord(match.group())
+    return f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}"
+
+
+def printable(value: Any) -> Any:
+    """`value` (a daemon's reply or event) with every control character of every string and
+    key escaped as \\xNN or \\uNNNN; other values unchanged."""
+    if isinstance(value, str):
+        return _UNPRINTABLE.sub(_escape, value)
+    if isinstance(value, dict):
+        return {printable(k): printable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [printable(v) for v in value]
+    return value
+
+
+def json_text(value: Any) -> str:
+    """One line of JSON (NaN as null) whose strings show no control character raw."""
+    text = json.dumps(finite_json(value), allow_nan=False, ensure_ascii=False)
+    return _UNPRINTABLE_IN_JSON.sub(lambda m: f"\\u{ord(m.group()):04x}", text)
+
+
 def finite_json(value: Any) -> Any:
     """NaN/inf become null so that the output stays valid JSON."""
     if isinstance(value, float):
@@ -855,27 +888,28 @@ class WatchView:
         grid.add_row("state", Text(state, style=_STATE_STYLE.get(state, "")))
         seq = "  ".join(_text(v, 60) for v in (self.sequence_id, self.kind, self.phase)
                         if v not in (None, ""))
-        grid.add_row("sequence", seq or "-")
+        # every cell from the daemon is a Text: a plain str would be read as rich markup
+        grid.add_row("sequence", Text(seq or "-"))
         if self.k is not None:
             label = _frame_text(self.k, self.of) or ""
             if self.of:
                 bar = Table.grid(padding=(0, 2))
                 bar.add_row(ProgressBar(total=self.of, completed=min(self.k, self.of),
-                                        width=30), label)
+                                        width=30), Text(label))
                 grid.add_row("frame", bar)
             else:
-                grid.add_row("frame", label)
-        grid.add_row("estimate", _estimate_text(self.estimate, self.plate)
-                     if self.estimate is not None else "-")
+                grid.add_row("frame", Text(label))
+        grid.add_row("estimate", Text(_estimate_text(self.estimate, self.plate)
+                                      if self.estimate is not None else "-"))
         if self.estimate is not None:
             for name, key in (("  outer", "tt_outer_lod"), ("  inner", "tt_inner_lod")):
                 p = _pair(self.estimate.get(key))
                 if p is not None:
                     grid.add_row(name, f"{_fmt_pair(p, '+.4f')} λ/D_L")
-        grid.add_row("correction", _correction_text(self.correction)
-                     if self.correction is not None else "-")
+        grid.add_row("correction", Text(_correction_text(self.correction)
+                                        if self.correction is not None else "-"))
         if self.last_offset is not None:
-            grid.add_row("offset", _text(self.last_offset, 160))
+            grid.add_row("offset", Text(_text(self.last_offset, 160)))
         if self.fault is not None:
             code = f"[{_text(self.fault['code'], 40)}] " if self.fault.get("code") else ""
             grid.add_row("fault", Text(code + _text(self.fault.get("reason", "?"), 200),
@@ -924,8 +958,7 @@ class _WatchOutput:
 
     def status(self, snapshot: Mapping[str, Any]) -> None:
         if self.mode == "json":
-            self._write(json.dumps(finite_json({"topic": "status", "data": dict(snapshot)}),
-                                   allow_nan=False))
+            self._write(json_text({"topic": "status", "data": dict(snapshot)}))
         elif self.mode == "lines":
             self._write("status     " + status_terse(snapshot, self.view.plate))
 
@@ -933,8 +966,7 @@ class _WatchOutput:
         if self.wanted is not None and topic not in self.wanted:
             return
         if self.mode == "json":
-            self._write(json.dumps(finite_json({"topic": topic, "data": dict(data)}),
-                                   allow_nan=False))
+            self._write(json_text({"topic": topic, "data": dict(data)}))
         elif self.mode == "lines":
             if self.wanted is None and topic in ("estimate", "correction"):
                 return   # the frame event that follows carries both: one line per frame
@@ -958,8 +990,10 @@ async def _watch(args: argparse.Namespace, target: _Target, token: str) -> int:
                      endpoint=target.telemetry)
     # a daemon publishes a heartbeat every heartbeat_s: this much silence means it is gone
     silence_s = max(args.timeout, 5 * target.heartbeat_s)
+    # people's views get escaped strings; --json escapes in its own way (json_text)
+    shown = (lambda data: data) if args.json else printable
     try:
-        snapshot = await client.request("status")
+        snapshot = shown(await client.request("status"))
         view.apply_status(snapshot)
         with _WatchOutput(args, view, wanted) as out:
             out.status(snapshot)
@@ -977,8 +1011,10 @@ async def _watch(args: argparse.Namespace, target: _Target, token: str) -> int:
                         f"no telemetry from {target.telemetry} for {silence_s:g} s "
                         "(daemon down, or --telemetry points elsewhere)",
                         endpoint=target.telemetry, command="watch")
-                view.apply(*item)
-                out.event(*item)
+                topic, data = item
+                data = shown(data)
+                view.apply(topic, data)
+                out.event(topic, data)
     finally:
         sub.close()
         client.close()
@@ -1092,7 +1128,7 @@ async def _request(target: _Target, token: str, command: str, wire_args: dict[st
 
 
 def _emit_json(obj: Any) -> None:
-    sys.stdout.write(json.dumps(finite_json(obj), allow_nan=False, ensure_ascii=False) + "\n")
+    sys.stdout.write(json_text(obj) + "\n")
     sys.stdout.flush()
 
 
@@ -1118,9 +1154,9 @@ def _run_daemon_command(args: argparse.Namespace) -> int:
     if args.json:
         _emit_json(result)
     elif args.terse:
-        _emit_lines(spec.terse(result, target))
+        _emit_lines(spec.terse(printable(result), target))
     else:
-        _emit_lines(spec.human(result, target))
+        _emit_lines(spec.human(printable(result), target))
     return EXIT_OK
 
 
@@ -1222,7 +1258,8 @@ def _offset_wire(args: argparse.Namespace) -> dict[str, Any]:
 
 def _unlock_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true",
-                   help="release it even when another observer holds it")
+                   help="operators only ([auth] operators): take the lock from whoever holds "
+                        "it; a running sequence goes on under you (logged with both names)")
 
 
 def _unlock_wire(args: argparse.Namespace) -> dict[str, Any]:
@@ -1230,7 +1267,10 @@ def _unlock_wire(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _unlock_lines(r: Mapping[str, Any]) -> list[str]:
-    released = r.get("released")
+    released, holder = r.get("released"), r.get("holder")
+    if holder:
+        was = f" (was held by {_text(released, 80)})" if released else ""
+        return [f"control handed to {_text(holder, 80)}{was}"]
     return [f"released (was held by {_text(released, 80)})" if released else "was not held"]
 
 
@@ -1294,8 +1334,9 @@ _COMMANDS = [
                   "image by about that much on the detector).",
                   _offset_args, _offset_wire, _plain(_offset_lines), _plain(_offset_terse)),
     DaemonCommand("unlock", "unlock", "release the control lock (--force: another's)",
-                  "Release the single-controller lock held by this observer's token; with "
-                  "--force, take it from whoever holds it (logged with who did it).",
+                  "Release the single-controller lock held by this observer; with --force, "
+                  "an operator ([auth] operators) takes it from whoever holds it (logged "
+                  "with both names).",
                   _unlock_args, _unlock_wire, _plain(_unlock_lines), _plain(_unlock_lines)),
     DaemonCommand("ping", "ping", "is the daemon there?",
                   "Ask the daemon who it is: version, pid, state.",
@@ -1397,11 +1438,11 @@ def _global_options(parser: argparse.ArgumentParser, *, suppress: bool) -> None:
                    help="the daemon's config file (default: config/qacitsd.toml) for the "
                         "endpoints")
     g.add_argument("--endpoint", metavar="URL", type=_endpoint, default=default(None),
-                   help="command endpoint (default: [daemon] command_endpoint, "
-                        "tcp://127.0.0.1:5570)")
+                   help="command endpoint (default: [daemon] command_endpoint, an ipc "
+                        "socket in $XDG_RUNTIME_DIR/qacits or /tmp/qacits-<uid>)")
     g.add_argument("--telemetry", metavar="URL", type=_endpoint, default=default(None),
                    help="telemetry endpoint (default: [daemon] telemetry_endpoint, "
-                        "tcp://127.0.0.1:5571)")
+                        "next to the command socket)")
     g.add_argument("--timeout", metavar="S", type=_seconds, default=default(DEFAULT_TIMEOUT_S),
                    help=f"seconds to wait for the acknowledgement, and again for the reply "
                         f"after it (default {DEFAULT_TIMEOUT_S:g}); ping, status, show, "
@@ -1466,7 +1507,7 @@ def command_parser(name: str, prog: str) -> argparse.ArgumentParser:
 
 def _fail(args: argparse.Namespace, code: str, message: str, status: int) -> int:
     """Report a failure: one line on stderr; with --json also an object on stdout."""
-    sys.stderr.write(f"{getattr(args, 'label', PROG)}: {message}\n")
+    sys.stderr.write(f"{getattr(args, 'label', PROG)}: {printable(message)}\n")
     if getattr(args, "json", False) and getattr(args, "func", None) is not _run_estimate:
         _emit_json({"error": {"code": code, "message": message}, "exit_code": status})
     return status
