@@ -13,6 +13,7 @@ import os
 import re
 import secrets
 import threading
+import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -270,11 +271,36 @@ def _safe_kind(kind: str) -> str:
 # --------------------------------------------------------------------------------------------
 # Atomic files: temp in the same folder, fsync, hard link under a free final name, unlink.
 
+# Out of file descriptors (EMFILE: this process; ENFILE: the system) is a passing state — a
+# burst of connections the socket guard has not shed yet — never a reason to fault a sequence:
+# the open is tried again, for up to EMFILE_WAIT_S, before it counts as a write failure.
+EMFILE_WAIT_S = 300.0
+_EMFILE_FIRST_PAUSE_S = 0.01
+_EMFILE_MAX_PAUSE_S = 0.5
+
+
+def _open(path: Path, flags: int, mode: int = 0o777) -> int:
+    """os.open, waiting while the process (or the system) is out of file descriptors."""
+    pause, waited = _EMFILE_FIRST_PAUSE_S, 0.0
+    while True:
+        try:
+            return os.open(path, flags, mode)
+        except OSError as exc:
+            if exc.errno not in (errno.EMFILE, errno.ENFILE) or waited >= EMFILE_WAIT_S:
+                raise
+            _log.warning("archive_out_of_descriptors", path=str(path), waited_s=round(waited, 3),
+                         error=errno.errorcode.get(exc.errno, str(exc.errno)), rate_limit=True)
+        # the worker thread's own pause: the event loop, and the sequence with it, waits on
+        # this write as on a slow disk
+        time.sleep(pause)
+        waited += pause
+        pause = min(pause * 2, _EMFILE_MAX_PAUSE_S)
+
 
 def _fsync_dir(folder: Path) -> None:
     """Make a new directory entry durable; some filesystems refuse, which costs only that."""
     try:
-        fd = os.open(folder, os.O_RDONLY)
+        fd = _open(folder, os.O_RDONLY)
     except OSError:
         return
     try:
@@ -297,7 +323,7 @@ def _write_new(folder: Path, names: Iterable[str], write: Callable[[IO[bytes]], 
     tmp = folder / f".{first}{TMP_MARK}{secrets.token_hex(4)}"
     final = folder / first
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        fd = _open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         with os.fdopen(fd, "wb") as fh:
             write(fh)
             fh.flush()
@@ -951,7 +977,7 @@ class Archive:
                 written.append(path)
                 seq.files.append(path.name)
             try:
-                seq.telemetry_fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+                seq.telemetry_fd = _open(path, os.O_WRONLY | os.O_APPEND)
             except OSError as exc:
                 raise ArchiveError(path, exc, "open") from exc
             self.telemetry_path = path
