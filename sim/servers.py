@@ -25,10 +25,11 @@ import zmq
 import zmq.asyncio
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
-from instruments.wire import BUSY, UUID_PATTERN, new_request_id
+from instruments.wire import BUSY, UUID_PATTERN, is_local_endpoint, new_request_id
 from instruments.zmq_curve import CurveError, load_keypair, start_authenticator
+from instruments.zmq_guard import BindRefusedError, prepare_ipc, raise_fd_limit
 from instruments.zmq_server import Command, CommandError, RequestServer, Result, ServerRequest
-from qacitsd.runtime.logs import configure_logging, get_logger
+from qacitsd.runtime.logs import configure_logging, flush_suppressed, get_logger
 from qacitsd.runtime.sdnotify import Notifier, watchdog_pings
 from sim.clock import VirtualClock
 from sim.config import (
@@ -620,6 +621,18 @@ async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scena
     }
     tables = {"camera": obs.camera_handlers(), "telescope": obs.telescope_handlers(),
               "control": obs.control_handlers()}
+    curve = bool(args.curve_secret_key)
+    try:
+        for name, endpoint in endpoints.items():
+            if not curve and not is_local_endpoint(endpoint):
+                raise BindRefusedError(
+                    f"the {name} endpoint {endpoint!r} can be reached from other machines and "
+                    "CURVE is off (--curve-secret-key): anyone could read the truth and move "
+                    "the telescope")
+            prepare_ipc(endpoint, curve=curve)
+    except BindRefusedError as exc:
+        sys.stderr.write(f"qacits-sim serve: {exc}\n")
+        return 1
     ctx = zmq.asyncio.Context()
     keys = authenticator = None
     if args.curve_secret_key:
@@ -637,7 +650,9 @@ async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scena
             obs.servers[name] = RequestServer.bind(
                 ctx, endpoint, tables[name], name=name, hwm=limits.hwm,
                 max_message_bytes=limits.max_message_bytes, memory_size=limits.request_memory,
-                boot_id=obs.boot_id, curve=keys)
+                boot_id=obs.boot_id, curve=keys,
+                # a key removed from the allow-list is refused from its next request
+                authorize=authenticator.allow.is_allowed if authenticator else None)
     except OSError as exc:
         for server in obs.servers.values():
             server.socket.close(0)
@@ -664,7 +679,9 @@ async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scena
         notifier, interval, lambda: not any(t.done() for t in tasks)), name="watchdog")
         if interval else None)
     stopper = asyncio.create_task(stop.wait())
+    flusher = asyncio.create_task(_flush_logs(), name="log-flush")
     done, _ = await asyncio.wait([stopper, *tasks], return_when=asyncio.FIRST_COMPLETED)
+    flusher.cancel()
     notifier.stopping()
     if pinger is not None:
         pinger.cancel()
@@ -685,10 +702,18 @@ async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scena
     return code
 
 
+async def _flush_logs(every_s: float = 1.0) -> None:
+    """Report the counts of rate-limited log lines once their window is over."""
+    while True:
+        await asyncio.sleep(every_s)
+        flush_suppressed()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `qacits-sim serve`; returns the exit status."""
     args = build_parser().parse_args(argv)
     configure_logging(args.log_level)
+    raise_fd_limit()
     from sim.config import ConfigError, load_scenario, load_sim_config
 
     try:
