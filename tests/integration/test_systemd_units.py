@@ -36,9 +36,30 @@ def _unit_text(name: str, etc: Path) -> str:
     return text.replace("/opt/qacitsd", str(ROOT)).replace("/etc/qacitsd", str(etc))
 
 
-def _exec_start(text: str, state_dir: Path) -> list[str]:
+def _exec_start(text: str, state_dir: Path, credentials: Path | None = None) -> list[str]:
     line = next(ln for ln in text.splitlines() if ln.startswith("ExecStart="))
-    return shlex.split(line.removeprefix("ExecStart=").replace("%S", str(state_dir)))
+    line = line.replace("%S", str(state_dir))
+    if credentials is not None:
+        line = line.replace("%d", str(credentials))
+    return shlex.split(line.removeprefix("ExecStart="))
+
+
+def _keys(etc: Path, credentials: Path) -> None:
+    """The key layout the units' install notes describe, under `etc`; the secrets systemd
+    would hand over (LoadCredential) copied into `credentials`."""
+    from instruments.zmq_curve import create_keypair
+
+    curve = etc / "curve"
+    if (curve / "qacitsd.key").exists():
+        return
+    for sub in ("clients", "sim-clients"):
+        (curve / sub).mkdir(parents=True, exist_ok=True)
+    credentials.mkdir(parents=True, exist_ok=True)
+    for name, credential in (("qacitsd", "curve-secret"), ("sim", "sim-secret")):
+        _, secret = create_keypair(curve, name)
+        shutil.copy(secret, credentials / credential)
+    shutil.copy(curve / "qacitsd.key", curve / "sim-clients" / "qacitsd.key")
+    create_keypair(curve / "clients", "observer")
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="needs systemd-analyze")
@@ -62,10 +83,17 @@ def test_the_units_keep_the_hardening_they_promise() -> None:
                      "ProtectSystem=strict", "DynamicUser=yes", "RestrictAddressFamilies=",
                      "SystemCallFilter=@system-service"):
             assert line in text, f"{name}: {line}"
+        # the last line against exhaustion (docs/security.md)
+        for line in ("LimitNOFILE=65536", "MemoryMax="):
+            assert line in text, f"{name}: {line}"
     daemon = (ROOT / "systemd" / "qacitsd.service").read_text()
     assert "StateDirectory=qacitsd" in daemon and "LoadCredential=curve-secret:" in daemon
+    sim = (ROOT / "systemd" / "qacits-sim.service").read_text()
+    assert "LoadCredential=sim-secret:" in sim and "--curve-secret-key %d/sim-secret" in sim
     config = (ROOT / "systemd" / "qacitsd.toml").read_text()
     assert "curve = true" in config and "${CREDENTIALS_DIRECTORY}/curve-secret" in config
+    # the daemon's own links to the instruments are CURVE too
+    assert config.count('server_public_key_file = "/etc/qacitsd/curve/sim.key"') == 2
 
 
 class NotifySocket:
@@ -104,7 +132,9 @@ def notify(tmp_path: Path) -> Iterator[NotifySocket]:
 
 def test_the_simulator_unit_notifies_ready_watchdog_and_stopping(tmp_path: Path,
                                                                  notify: NotifySocket) -> None:
-    argv = _exec_start(_unit_text("qacits-sim.service", tmp_path / "etc"), tmp_path)
+    _keys(tmp_path / "etc", tmp_path / "credentials")
+    argv = _exec_start(_unit_text("qacits-sim.service", tmp_path / "etc"), tmp_path,
+                       tmp_path / "credentials")
     argv += ["--profile", "fast", "--camera-endpoint", "tcp://127.0.0.1:*",
              "--telescope-endpoint", "tcp://127.0.0.1:*", "--control-endpoint",
              "tcp://127.0.0.1:*"]
@@ -196,15 +226,9 @@ def unit_daemon(tmp_path: Path, notify: NotifySocket,
                 instruments: dict[str, str] | None = None) -> Iterator[UnitDaemon]:
     """Run the unit's ExecStart by hand (systemd's environment: NOTIFY_SOCKET, WATCHDOG_USEC,
     CREDENTIALS_DIRECTORY) on systemd/qacitsd.toml made local; yields once it said READY."""
-    from instruments.zmq_curve import create_keypair
-
     etc = tmp_path / "etc"
     creds = tmp_path / "credentials"
-    (etc / "curve" / "clients").mkdir(parents=True)
-    creds.mkdir()
-    _, secret = create_keypair(etc / "curve", "qacitsd")
-    shutil.copy(secret, creds / "curve-secret")
-    create_keypair(etc / "curve" / "clients", "observer")
+    _keys(etc, creds)
     config = (ROOT / "systemd" / "qacitsd.toml").read_text()
     config = (config.replace("/opt/qacitsd", str(ROOT)).replace("/etc/qacitsd", str(etc))
               .replace("tcp://127.0.0.1:5570", "tcp://127.0.0.1:*")
@@ -252,7 +276,13 @@ def test_the_daemon_unit_survives_a_simulator_restart(tmp_path: Path,
                                                       notify: NotifySocket) -> None:
     from qacitsd import launch
 
-    sim = launch.start("qacits-sim", launch.sim_argv(scenario="keck-oct2015", profile="fast"),
+    etc = tmp_path / "etc"
+    _keys(etc, tmp_path / "credentials")
+    # the simulator as its unit runs it: CURVE on every port, the daemon's key allowed
+    curve = ["--curve-secret-key", str(etc / "curve" / "sim.key_secret"),
+             "--curve-allowed-dir", str(etc / "curve" / "sim-clients")]
+    sim = launch.start("qacits-sim", launch.sim_argv(scenario="keck-oct2015", profile="fast",
+                                                      extra=curve),
                        tmp_path / "sim.log")
     again = None
     try:
@@ -262,8 +292,8 @@ def test_the_daemon_unit_survives_a_simulator_restart(tmp_path: Path,
             sim.stop()   # systemctl restart qacits-sim
             again = launch.start("qacits-sim", launch.sim_argv(
                 scenario="keck-oct2015", profile="fast",
-                endpoints={k: sim.ready[k] for k in ("camera", "telescope", "control")}),
-                tmp_path / "sim-again.log")
+                endpoints={k: sim.ready[k] for k in ("camera", "telescope", "control")},
+                extra=curve), tmp_path / "sim-again.log")
             started = daemon.qacits("start", "science.frames=2")
             assert started.returncode == 0, started.stderr
             watched = daemon.qacits("watch", "--until-idle", "--terse", timeout_s=240.0)
