@@ -1,7 +1,9 @@
 """`make demo`: the simulator and the daemon as processes, one full sequence through the client.
 
 It starts `qacits-sim serve` (keck-oct2015, time scale 0: virtual time jumps from event to
-event) and `qacitsd` on free loopback ports, asks the daemon for a sequence — calibration,
+event) and `qacitsd` on free loopback ports, as the service runs them: CURVE on every link, with
+key pairs made for the run in its folder (the daemon's, the simulator's, the observer's).  It
+asks the daemon for a sequence — calibration,
 optimisation and N science frames — through the same client the observer commands use, follows
 its telemetry, then reads the archive the daemon wrote and prints what happened: the time each
 phase took in sky time, the true residual (from the simulator's truth keywords, which the
@@ -24,7 +26,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from qacitsd import launch
-from qacitsd.cli import UsageError, finite_json, parse_assignments
+from qacitsd.cli import UsageError, finite_json, parse_assignments, printable
 from qacitsd.client import DaemonClient, DaemonClientError, client_token
 from qacitsd.settings import load_settings
 
@@ -72,7 +74,7 @@ async def _follow(client: DaemonClient, start_args: dict[str, Any], say: Any
                 if last.get("sequence_id") == sequence_id:
                     return dict(last)
                 continue
-            topic, data = got
+            topic, data = got[0], printable(got[1])
             if data.get("sequence_id") not in (None, sequence_id):
                 continue
             if topic == "state":
@@ -154,27 +156,31 @@ async def run(args: argparse.Namespace, say: Any) -> dict[str, Any]:
     plate = settings.plate.plate()
     say(f"qacits demo: scenario {args.scenario!r} ({args.profile} profile), {args.frames} "
         f"science frames, data and logs in {out}")
+    keys = launch.make_curve_keys(_fresh(out / "curve"))
+    config = launch.write_daemon_config(out / "qacitsd.toml", keys.daemon_config())
     sim = launch.start("qacits-sim", launch.sim_argv(scenario=args.scenario,
-                                                      profile=args.profile),
+                                                      profile=args.profile,
+                                                      extra=keys.sim_args()),
                        out / "qacits-sim.log")
     daemon = None
     try:
-        say(f"  qacits-sim up (pid {sim.pid}): camera {sim.ready['camera']}, telescope "
+        say(f"  qacits-sim up (pid {sim.pid}, CURVE): camera {sim.ready['camera']}, telescope "
             f"{sim.ready['telescope']}")
         daemon = launch.start("qacitsd", launch.daemon_argv(
             camera=sim.ready["camera"], telescope=sim.ready["telescope"],
-            data_root=out / "data"), out / "qacitsd.log")
-        say(f"  qacitsd up (pid {daemon.pid}): commands {daemon.ready['command']}, telemetry "
-            f"{daemon.ready['telemetry']}")
+            data_root=out / "data", config=str(config)), out / "qacitsd.log")
+        say(f"  qacitsd up (pid {daemon.pid}, CURVE): commands {daemon.ready['command']}, "
+            f"telemetry {daemon.ready['telemetry']}; keys in {keys.root}")
         client = DaemonClient(daemon.ready["command"], token=client_token(), timeout_s=30.0,
-                              telemetry_endpoint=daemon.ready["telemetry"])
+                              telemetry_endpoint=daemon.ready["telemetry"],
+                              curve=keys.to_daemon())
         try:
             params = {"science.frames": args.frames, **args.params}
             end = await _follow(client, params, say)
             status = await client.request("status")
         finally:
             client.close()
-        t_end = await _virtual_time(sim.ready["control"])
+        t_end = await _virtual_time(sim.ready["control"], keys)
         data_dir = Path(status["data_dir"]) if status.get("data_dir") else None
         result: dict[str, Any] = {
             "scenario": args.scenario, "profile": args.profile,
@@ -191,11 +197,21 @@ async def run(args: argparse.Namespace, say: Any) -> dict[str, Any]:
         sim.stop()
 
 
-async def _virtual_time(control_endpoint: str) -> float:
+def _fresh(directory: Path) -> Path:
+    """`directory` emptied of an earlier run's keys (an --out folder used twice)."""
+    import shutil
+
+    if directory.exists():
+        shutil.rmtree(directory)
+    return directory
+
+
+async def _virtual_time(control_endpoint: str, keys: launch.CurveKeys) -> float:
     """The simulator's virtual clock now (its control port): the end of the last event."""
     from instruments.zmq_client import RequestClient
 
-    client = RequestClient(control_endpoint, name="sim-control", timeout_s=10.0)
+    client = RequestClient(control_endpoint, name="sim-control", timeout_s=10.0,
+                           curve=keys.to_sim())
     try:
         return float((await client.request("truth")).result["t_s"])
     finally:

@@ -1,18 +1,24 @@
-"""Start `qacits-sim serve` and `qacitsd` as processes and wait for their JSON ready lines."""
+"""Start `qacits-sim serve` and `qacitsd` as processes and wait for their JSON ready lines, and
+the CURVE keys that make every link between them (and their clients) authenticated."""
 
 from __future__ import annotations
 
 import json
 import os
 import queue
+import shutil
 import signal
 import subprocess
 import sys
 import threading
-from collections.abc import Callable
+import tomllib
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from instruments.zmq_curve import CurveClient
 
 READY_TIMEOUT_S = 120.0
 STOP_TIMEOUT_S = 20.0
@@ -28,6 +34,7 @@ class Process:
     ready: dict[str, Any]
     stderr_path: Path
     argv: list[str] = field(default_factory=list)
+    curve: CurveKeys | None = None   # the keys it was started with (None: no CURVE)
 
     @property
     def pid(self) -> int:
@@ -126,3 +133,102 @@ def daemon_argv(*, camera: str, telescope: str, data_root: Path, config: str | N
     if config is not None:
         argv += ["--config", config]
     return argv + list(extra or [])
+
+
+# --------------------------------------------------------------------------------------------
+# CURVE on every link: the key layout systemd/qacitsd.toml describes, in one directory
+
+
+@dataclass(frozen=True)
+class CurveKeys:
+    """Key pairs and allow-lists for a simulator and a daemon that speak CURVE only: the
+    simulator admits the daemon (and `control`, for a harness's truth), the daemon admits its
+    observers.  Made by `make_curve_keys`."""
+
+    root: Path
+
+    def secret(self, name: str) -> Path:
+        """The secret key file of `name` (qacitsd, sim, control or an observer)."""
+        return self.root / f"{name}.key_secret"
+
+    def public(self, name: str) -> Path:
+        """The public key file of `name`."""
+        return self.root / f"{name}.key"
+
+    @property
+    def sim_clients(self) -> Path:
+        """The simulator's allow-list."""
+        return self.root / "sim-clients"
+
+    @property
+    def daemon_clients(self) -> Path:
+        """The daemon's allow-list."""
+        return self.root / "clients"
+
+    def sim_args(self) -> list[str]:
+        """`qacits-sim serve` options: CURVE on every port."""
+        return ["--curve-secret-key", str(self.secret("sim")),
+                "--curve-allowed-dir", str(self.sim_clients)]
+
+    def daemon_config(self, operators: tuple[str, ...] = ()) -> dict[str, dict[str, Any]]:
+        """qacitsd.toml tables: CURVE on its sockets and towards both instruments."""
+        sim_public = str(self.public("sim"))
+        return {"auth": {"curve": True, "secret_key_file": str(self.secret("qacitsd")),
+                         "allowed_clients_dir": str(self.daemon_clients),
+                         "public_key_file": str(self.public("qacitsd")),
+                         "operators": list(operators)},
+                "camera": {"server_public_key_file": sim_public},
+                "telescope": {"server_public_key_file": sim_public}}
+
+    def to_daemon(self, who: str = "observer") -> CurveClient:
+        """A client of the daemon with `who`'s key."""
+        from instruments.zmq_curve import CurveClient, load_keypair, load_public_key
+
+        return CurveClient(load_keypair(self.secret(who)),
+                           load_public_key(self.public("qacitsd")))
+
+    def to_sim(self, who: str = "control") -> CurveClient:
+        """A client of the simulator with `who`'s key (`control`, or the daemon's)."""
+        from instruments.zmq_curve import CurveClient, load_keypair, load_public_key
+
+        return CurveClient(load_keypair(self.secret(who)), load_public_key(self.public("sim")))
+
+
+def make_curve_keys(directory: Path, *, observers: tuple[str, ...] = ("observer",),
+                    strangers: tuple[str, ...] = ()) -> CurveKeys:
+    """Key pairs for the daemon, the simulator, a `control` harness, each observer (allowed by
+    the daemon) and each stranger (allowed by nobody), with both allow-lists, in `directory`
+    (secret files mode 0600)."""
+    from instruments.zmq_curve import create_keypair
+
+    keys = CurveKeys(Path(directory))
+    for allow in (keys.sim_clients, keys.daemon_clients):
+        allow.mkdir(parents=True, exist_ok=True)
+    for name in ("qacitsd", "sim", "control", *observers, *strangers):
+        create_keypair(keys.root, name)
+    for name in ("qacitsd", "control"):
+        shutil.copy(keys.public(name), keys.sim_clients / f"{name}.key")
+    for name in observers:
+        shutil.copy(keys.public(name), keys.daemon_clients / f"{name}.key")
+    return keys
+
+
+def write_daemon_config(path: Path, overrides: Mapping[str, Mapping[str, Any]],
+                        base: Path | None = None) -> Path:
+    """A copy of qacitsd.toml (`base`, default the config directory's) with some tables' keys
+    changed ("sequence.science" names a sub-table), the model path made absolute."""
+    import tomli_w
+
+    from qacitsd.settings import load_settings
+
+    settings = load_settings(base)
+    doc = tomllib.loads(Path(settings.source).read_text())
+    doc.setdefault("model", {})["path"] = str(settings.model_path)
+    for table, values in overrides.items():
+        node = doc
+        for part in table.split("."):
+            node = node.setdefault(part, {})
+        node.update(values)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(tomli_w.dumps(doc))
+    return path

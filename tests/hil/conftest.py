@@ -1,21 +1,24 @@
-"""The daemon and the simulator as real processes for the hardware-in-the-loop tests."""
+"""The daemon and the simulator as real processes for the hardware-in-the-loop tests.
+
+They run as the service does (systemd/): CURVE on every port of both, the daemon a CURVE client
+of the simulator.  `daemon_client` and `sim_client` make clients with the rig's keys.
+"""
 
 from __future__ import annotations
 
 import time
-import tomllib
 from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
-import tomli_w
 
 from instruments.zmq_client import RequestClient
 from qacitsd import launch
 from qacitsd.client import DaemonClient
-from qacitsd.settings import load_settings
+
+TOKEN = "hil-test@localhost/1"
 
 
 @dataclass
@@ -64,30 +67,33 @@ class Rig:
 
 def daemon_config(tmp: Path, overrides: dict[str, dict[str, Any]]) -> Path:
     """A copy of config/qacitsd.toml with some tables' keys changed (model path made absolute)."""
-    settings = load_settings()
-    doc = tomllib.loads(Path(settings.source).read_text())
-    doc["model"]["path"] = str(settings.model_path)
-    for table, values in overrides.items():
-        node = doc
-        for part in table.split("."):
-            node = node.setdefault(part, {})
-        node.update(values)
-    path = tmp / "qacitsd.toml"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(tomli_w.dumps(doc))
-    return path
+    return launch.write_daemon_config(tmp / "qacitsd.toml", overrides)
+
+
+def _merged(*docs: dict[str, dict[str, Any]] | None) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for doc in docs:
+        for table, values in (doc or {}).items():
+            out.setdefault(table, {}).update(values)
+    return out
 
 
 def start_rig(tmp: Path, *, scenario: str = "keck-oct2015", profile: str = "fast",
               config: dict[str, dict[str, Any]] | None = None,
               preexec: Callable[[], None] | None = None,
               sim_endpoints: dict[str, str] | None = None,
+              operators: tuple[str, ...] = (),
+              observers: tuple[str, ...] = ("observer",),
               ) -> tuple[launch.Process, launch.Process]:
-    """The two processes, each ready (its JSON ready line read)."""
+    """The two processes, each ready (its JSON ready line read), CURVE on every link; both
+    carry the keys (`Process.curve`)."""
+    keys = launch.make_curve_keys(tmp / "curve", observers=observers, strangers=("stranger",))
     sim = launch.start("qacits-sim", launch.sim_argv(scenario=scenario, profile=profile,
-                                                      endpoints=sim_endpoints),
+                                                      endpoints=sim_endpoints,
+                                                      extra=keys.sim_args()),
                        tmp / "sim.log")
-    cfg = str(daemon_config(tmp, config)) if config else None
+    sim.curve = keys
+    cfg = str(daemon_config(tmp, _merged(keys.daemon_config(operators), config)))
     try:
         daemon = launch.start("qacitsd", launch.daemon_argv(
             camera=sim.ready["camera"], telescope=sim.ready["telescope"],
@@ -95,7 +101,27 @@ def start_rig(tmp: Path, *, scenario: str = "keck-oct2015", profile: str = "fast
     except Exception:
         sim.stop()
         raise
+    daemon.curve = keys
     return sim, daemon
+
+
+def daemon_client(daemon: launch.Process, *, who: str | None = "observer",
+                  token: str = TOKEN, **kwargs: Any) -> DaemonClient:
+    """A client of the rig's daemon with `who`'s key (None: no key at all)."""
+    assert daemon.curve is not None
+    kwargs.setdefault("timeout_s", 20.0)
+    return DaemonClient(daemon.ready["command"], token=token,
+                        telemetry_endpoint=daemon.ready["telemetry"],
+                        curve=daemon.curve.to_daemon(who) if who else None, **kwargs)
+
+
+def sim_client(sim: launch.Process, port: str = "control", *, who: str | None = "control",
+               **kwargs: Any) -> RequestClient:
+    """A client of one of the rig's simulator ports with `who`'s key (None: no key)."""
+    assert sim.curve is not None
+    kwargs.setdefault("timeout_s", 20.0)
+    return RequestClient(sim.ready[port], name=port,
+                         curve=sim.curve.to_sim(who) if who else None, **kwargs)
 
 
 @pytest.fixture
@@ -119,9 +145,8 @@ async def rig(rig_factory: Callable[..., tuple[launch.Process, launch.Process]],
               tmp_path: Path) -> AsyncIterator[Rig]:
     """keck-oct2015 on the fast profile, a daemon on it, and clients."""
     sim, daemon = rig_factory()
-    client = DaemonClient(daemon.ready["command"], token="hil-test@localhost/1",
-                          timeout_s=20.0, telemetry_endpoint=daemon.ready["telemetry"])
-    control = RequestClient(sim.ready["control"], name="control", timeout_s=20.0)
+    client = daemon_client(daemon)
+    control = sim_client(sim)
     yield Rig(sim, daemon, tmp_path / "rig0" / "data", client, control)
     client.close()
     control.close()

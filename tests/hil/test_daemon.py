@@ -14,8 +14,7 @@ import pytest
 from astropy.io import fits
 from astropy.table import Table
 
-from qacitsd.client import DaemonClient
-from tests.hil.conftest import Rig
+from tests.hil.conftest import Rig, daemon_client, sim_client
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -75,8 +74,7 @@ async def test_status_answers_during_an_exposure(rig: Rig) -> None:
     # hold the next exposure for 30 s of wall time: status must answer meanwhile
     await rig.control.request("inject", {"stall_expose_s": 30.0})
     await rig.client.request("calibrate", {"params": {}})
-    quick = DaemonClient(rig.daemon.ready["command"], token="hil-test@localhost/1",
-                         timeout_s=2.0, retries=0)
+    quick = daemon_client(rig.daemon, timeout_s=2.0, retries=0)
     try:
         deadline = time.monotonic() + 60.0
         while not (await _camera_status(rig))["exposing"]:   # each poll is a round trip
@@ -90,9 +88,7 @@ async def test_status_answers_during_an_exposure(rig: Rig) -> None:
 
 
 async def _camera_status(rig: Rig) -> dict:
-    from instruments.zmq_client import RequestClient
-
-    cam = RequestClient(rig.sim.ready["camera"], name="camera", timeout_s=10.0)
+    cam = sim_client(rig.sim, "camera", timeout_s=10.0)
     try:
         return dict((await cam.request("status")).result)
     finally:
@@ -148,13 +144,11 @@ def test_the_demo_runs_a_sequence_and_prints_one_json_line(tmp_path: Path) -> No
 
 
 async def test_calibrate_matrix_recovers_the_misrotated_mapping(rig_factory) -> None:
-    from instruments.zmq_client import RequestClient
     from qacitsd.core.control import CommandMatrix
 
     sim, daemon = rig_factory(scenario="misrotated")
-    client = DaemonClient(daemon.ready["command"], token="hil-test@localhost/1",
-                          timeout_s=30.0, telemetry_endpoint=daemon.ready["telemetry"])
-    control = RequestClient(sim.ready["control"], name="control", timeout_s=30.0)
+    client = daemon_client(daemon, timeout_s=30.0)
+    control = sim_client(sim, timeout_s=30.0)
     try:
         mapping = np.array((await control.request("truth")).result["mapping_matrix"])
         rotation = math.degrees(math.atan2(mapping[1, 0], mapping[0, 0]))

@@ -14,11 +14,9 @@ from typing import Any
 
 import pytest
 
-from instruments.zmq_client import RequestClient
 from qacitsd import launch
 from qacitsd.archive import verify_archive
-from qacitsd.client import DaemonClient
-from tests.hil.conftest import Rig
+from tests.hil.conftest import Rig, daemon_client, sim_client
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -26,10 +24,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _rig(sim: launch.Process, daemon: launch.Process, data_root: Path) -> Rig:
-    client = DaemonClient(daemon.ready["command"], token="hil-test@localhost/1",
-                          timeout_s=20.0, telemetry_endpoint=daemon.ready["telemetry"])
-    control = RequestClient(sim.ready["control"], name="control", timeout_s=20.0)
-    return Rig(sim, daemon, data_root, client, control)
+    return Rig(sim, daemon, data_root, daemon_client(daemon), sim_client(sim))
 
 
 async def _science_frames(rig: Rig, params: dict[str, Any], *, arm: dict[str, Any],
@@ -180,10 +175,11 @@ async def test_the_simulator_killed_and_restarted_mid_sequence(rig_factory, tmp_
         assert status["fault"]["code"] in ("camera_timeout", "instrument_timeout",
                                            "offset_outcome_unknown")
         assert (await rig.client.request("ping"))["server"] == "qacitsd"   # still up
+        assert sim.curve is not None   # the same keys: the daemon's links handshake again
         again = launch.start("qacits-sim", launch.sim_argv(
             scenario="keck-oct2015", profile="fast",
-            endpoints={k: sim.ready[k] for k in ("camera", "telescope", "control")}),
-            tmp_path / "sim-again.log")
+            endpoints={k: sim.ready[k] for k in ("camera", "telescope", "control")},
+            extra=sim.curve.sim_args()), tmp_path / "sim-again.log")
         try:
             assert again.ready["boot_id"] != sim.ready["boot_id"]
             await rig.client.request("resume")
