@@ -380,6 +380,10 @@ class Observatory:
                 event.set()   # at once, even before the handler task sees its cancellation
             if server.cancel(rid):
                 cancelled.append(rid)
+        # no longer in flight for the client from now: the abort's reply may reach it, and its
+        # next expose arrive, before the cancelled handler has run its cleanup (the render
+        # lock still keeps the two renders apart)
+        self._exposing.difference_update(cancelled)
         return cancelled
 
     async def abort(self, req: ServerRequest) -> dict[str, Any]:
