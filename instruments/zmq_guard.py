@@ -19,7 +19,6 @@ the same port is shed, which is what the budget asks for anyway).
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import errno
 import itertools
@@ -27,20 +26,23 @@ import os
 import resource
 import socket
 import stat
+import threading
 import time
 from typing import Any
 
 import zmq
 from zmq.utils.monitor import parse_monitor_message
 
-# Descriptors kept free for the process's own work (files, links, threads): a quarter of the
-# limit, at least MIN_RESERVE_FDS and at most MAX_RESERVE_FDS.  Shedding follows the accepts
-# by a loop pass, so a burst of connections overshoots the threshold: with 1 100 connections
-# opened as fast as one client could, the 1 024-descriptor daemon peaked 117 above it.
+# Descriptors kept free for the process's own work (files, links, threads): a third of the
+# limit, at least MIN_RESERVE_FDS and at most MAX_RESERVE_FDS.  A shed connection holds its
+# descriptor until libzmq's I/O thread has seen it close, while that thread goes on accepting,
+# so a flood overshoots the threshold: under 1 100 peers re-opened as fast as they were shed,
+# a 1 024-descriptor daemon peaked 173 above a threshold of 768 (tests/security).
 MIN_RESERVE_FDS = 128
 MAX_RESERVE_FDS = 4096
-RESERVE_FRACTION = 4
+RESERVE_FRACTION = 3
 COUNT_EVERY_S = 0.02
+GUARD_POLL_MS = 200   # how often a guard's thread looks whether it should stop
 _EVENTS = zmq.EVENT_LISTENING | zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED
 _monitor_ids = itertools.count()
 
@@ -69,6 +71,7 @@ class FdBudget:
         self.limit = int(limit)
         self.reserve = int(reserve if reserve is not None else max(
             MIN_RESERVE_FDS, min(MAX_RESERVE_FDS, self.limit // RESERVE_FRACTION)))
+        self.lock = threading.Lock()
         self.live = 0          # connections accepted and not yet gone, over every guard
         self._others = open_fds()
         self.shed = 0
@@ -97,7 +100,9 @@ class FdBudget:
             n = open_fds(self.limit)
             self._counted_at = now
             self.max_open = max(self.max_open, n)
-            self._others = max(0, n - self.live)
+            # the estimate is the count plus what the events said since; `live` may drift
+            # (a monitor event lost under a flood), the count corrects it
+            self._others = n - self.live
             estimate = n
         return estimate > self.threshold
 
@@ -135,33 +140,45 @@ class ConnectionGuard:
             self._note_endpoint(endpoint)
         addr = f"inproc://qacits-guard-{os.getpid()}-{next(_monitor_ids)}"
         sock.monitor(addr, _EVENTS)
+        # the PAIR is the guard thread's alone once it runs (a zmq socket is not thread-safe)
         self._pair: zmq.Socket[Any] = zmq.Socket(sock.context, zmq.PAIR)
         self._pair.setsockopt(zmq.LINGER, 0)
         self._pair.connect(addr)
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._fd = -1
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
 
     def start(self) -> None:
-        """Watch the monitor from the running event loop."""
-        loop = asyncio.get_running_loop()
-        self._loop = loop
-        self._fd = int(self._pair.getsockopt(zmq.FD))
-        loop.add_reader(self._fd, self._drain)
-        loop.call_soon(self._drain)   # events queued before the reader was added
+        """Watch the monitor from a thread of its own: shedding must not wait for the event
+        loop, which the flood itself (or a frame's estimate) keeps busy — run from the loop,
+        the guard let a 1 024-descriptor daemon reach 956 under 1 100 peers."""
+        self._thread = threading.Thread(target=self._run, name=f"guard-{self.name}",
+                                        daemon=True)
+        self._thread.start()
 
     def close(self) -> None:
         """Stop watching (before the socket closes)."""
-        if self._loop is not None and self._fd >= 0 and not self._loop.is_closed():
-            self._loop.remove_reader(self._fd)
-        self._fd = -1
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self._stop.set()
+            thread.join(5 * GUARD_POLL_MS / 1000)
+            if thread.is_alive():   # never close a socket a live thread may still use
+                return
         if not self.sock.closed:
             with contextlib.suppress(zmq.ZMQError):
                 self.sock.disable_monitor()
         self._pair.close(0)
 
+    def _run(self) -> None:
+        poller = zmq.Poller()
+        poller.register(self._pair, zmq.POLLIN)
+        while not self._stop.is_set():
+            try:
+                if poller.poll(GUARD_POLL_MS):
+                    self._drain()
+            except zmq.ZMQError:
+                return
+
     def _drain(self) -> None:
-        if self._pair.closed:
-            return
         while True:
             try:
                 msg = self._pair.recv_multipart(zmq.NOBLOCK)
@@ -178,6 +195,10 @@ class ConnectionGuard:
 
     def on_event(self, kind: int, value: int, endpoint: str) -> None:
         """One monitor event: count connections; shed an accepted one past the budget."""
+        with self.budget.lock:   # the guards of one process share it, each in its thread
+            self._on_event(kind, value, endpoint)
+
+    def _on_event(self, kind: int, value: int, endpoint: str) -> None:
         budget = self.budget
         if kind == zmq.EVENT_LISTENING:
             self._note_endpoint(endpoint)

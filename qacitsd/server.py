@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import os
 import time
 from collections.abc import Awaitable, Callable, Iterable
@@ -32,6 +33,7 @@ from qacitsd.sequence import Engine, EngineError
 from qacitsd.settings import Float
 
 TELEMETRY_HWM = 1000
+REBIND_PAUSE_S = 0.01   # between tries of the telemetry bind after a revocation
 # error codes of this server beyond the wire's and the engine's (docs/protocol.md)
 LOCKED = "locked"
 FORBIDDEN = "forbidden"
@@ -431,10 +433,10 @@ class DaemonServer:
             self.publish(events.HEARTBEAT, {"state": self.engine.state.value,
                                             "t_wall_s": time.time(), "pid": self.pid})
             flush_suppressed()   # the counts of rate-limited log lines, once their window ends
-            self._check_revoked()
+            await self._check_revoked()
             await asyncio.sleep(self.heartbeat_s)
 
-    def _check_revoked(self) -> None:
+    async def _check_revoked(self) -> None:
         """A key gone from the allow-list: its telemetry subscription ends (the socket is bound
         again, so every subscriber handshakes afresh and only allowed keys come back), and the
         lock it held is released.  Its command requests are refused by `authorize` already."""
@@ -449,11 +451,23 @@ class DaemonServer:
             self.lock.release()
             self._log.warning("lock_released_revoked", client=holder.name)
         if self.pub is not None:
-            where = self.bound_telemetry
-            with contextlib.suppress(zmq.ZMQError):
-                self.pub.unbind(where)
+            await self._rebind_telemetry()
+        self._log.warning("curve_sessions_dropped", clients=sorted(revoked))
+
+    async def _rebind_telemetry(self) -> None:
+        """Unbind the PUB (its sessions end) and bind it again at the same address; libzmq
+        closes the old listener in its own thread, so the bind is tried until the address is
+        free (it never stays unbound: the heartbeat depends on it)."""
+        assert self.pub is not None
+        where = self.bound_telemetry
+        with contextlib.suppress(zmq.ZMQError):
+            self.pub.unbind(where)
+        for attempt in itertools.count():
             try:
                 self.pub.bind(where)
+                return
             except zmq.ZMQError as exc:
-                self._log.error("telemetry_rebind_failed", endpoint=where, error=str(exc))
-        self._log.warning("curve_sessions_dropped", clients=sorted(revoked))
+                if attempt % 100 == 99:
+                    self._log.error("telemetry_rebind_failed", endpoint=where, error=str(exc),
+                                    attempts=attempt + 1, rate_limit=True)
+                await asyncio.sleep(REBIND_PAUSE_S)
