@@ -141,6 +141,13 @@ def test_the_demo_runs_a_sequence_and_prints_one_json_line(tmp_path: Path) -> No
         assert key in result, key
     assert result["converged"] is True and result["science_frames"] == 3
     assert Path(result["data_dir"]).is_dir()
+    # as the service runs: both processes served CURVE only, the daemon its instruments' client
+    for log in ("qacitsd.log", "qacits-sim.log"):
+        ready = [json.loads(line) for line in (tmp_path / "demo" / log).read_text().splitlines()
+                 if '"event": "ready"' in line]
+        assert ready and ready[0]["curve"] is True, log
+    config = (tmp_path / "demo" / "qacitsd.toml").read_text()
+    assert config.count("server_public_key_file") == 2 and "sim.key" in config
 
 
 async def test_calibrate_matrix_recovers_the_misrotated_mapping(rig_factory) -> None:
