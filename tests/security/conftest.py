@@ -7,6 +7,7 @@ what it logged (structlog JSON lines on stderr).
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import resource
@@ -14,11 +15,12 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import pytest
+import zmq
 
 from instruments.zmq_client import RequestClient
 from qacitsd import launch
@@ -71,6 +73,32 @@ def zmtp_null_greeting(socket_type: bytes = b"DEALER") -> bytes:
     body = b"\x05READY" + bytes([len(name)]) + name + struct.pack(">I", len(socket_type)) \
         + socket_type
     return greeting + b"\x04" + bytes([len(body)]) + body
+
+
+# requests in flight per peer: within the daemon's per-peer high-water mark (100), beyond which
+# a ROUTER drops replies rather than block
+BATCH = 50
+
+
+def exchange_batches(sock: zmq.Socket, messages: Iterable[list[bytes]]) -> int:
+    """Send `messages` on a DEALER, BATCH at a time, reading each batch's answers; how many
+    answers came (the first one missing for 30 s ends it).  Blocking: run it in a thread."""
+    answered = 0
+    batch: list[list[bytes]] = []
+    for message in itertools.chain(messages, [None]):
+        if message is not None:
+            batch.append(message)
+        if len(batch) < BATCH and message is not None:
+            continue
+        for frames in batch:
+            sock.send_multipart(frames)
+        for _ in batch:
+            if not sock.poll(30_000):
+                return answered
+            sock.recv_multipart()
+            answered += 1
+        batch = []
+    return answered
 
 
 def raise_own_fd_limit(wanted: int) -> int:
@@ -174,6 +202,19 @@ class SecRig:
     def sim_as(self, port: str, who: str | None, **kwargs: Any) -> RequestClient:
         """A client of a simulator port with `who`'s key (None: none)."""
         return sim_client(self.sim, port, who=who, **kwargs)
+
+    def dealer(self, ctx: zmq.Context, who: str | None, port: str = "command") -> zmq.Socket:
+        """A raw DEALER on a daemon port with `who`'s key pair (None: no CURVE), connected."""
+        from instruments.zmq_curve import load_keypair, load_public_key
+
+        sock = ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        if who is not None:
+            keys = load_keypair(self.keys.secret(who))
+            sock.curve_publickey, sock.curve_secretkey = keys.public, keys.secret or b""
+            sock.curve_serverkey = load_public_key(self.keys.public("qacitsd"))
+        sock.connect(self.daemon.ready[port])
+        return sock
 
     def events(self, name: str) -> list[dict[str, Any]]:
         """The daemon's log events called `name`."""

@@ -13,7 +13,7 @@ import zmq
 
 from instruments import wire
 from qacitsd.client import DaemonError
-from tests.security.conftest import SecRig, log_events, log_lines
+from tests.security.conftest import SecRig, exchange_batches, log_events, log_lines
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -61,25 +61,13 @@ async def test_a_flood_of_refused_commands_is_counted_not_logged(rig: SecRig) ->
     assert counted >= n   # nothing lost: every refusal is a line or in a count
 
 
-def _stranger_socket(ctx: zmq.Context, rig: SecRig) -> zmq.Socket:
-    from instruments.zmq_curve import load_keypair, load_public_key
-
-    stranger = load_keypair(rig.keys.secret("stranger"))
-    s = ctx.socket(zmq.DEALER)
-    s.setsockopt(zmq.LINGER, 0)
-    s.curve_publickey, s.curve_secretkey = stranger.public, stranger.secret or b""
-    s.curve_serverkey = load_public_key(rig.keys.public("qacitsd"))
-    s.connect(rig.daemon.ready["command"])
-    return s
-
-
 async def test_denied_handshakes_are_counted_and_status_keeps_answering(rig: SecRig) -> None:
     quiet = [await _status_ms(rig) for _ in range(30)]
     ctx = zmq.Context()
     loud: list[float] = []
     try:
         for _ in range(4):   # 4 × 500 handshakes with a key nobody allowed
-            socks = [_stranger_socket(ctx, rig) for _ in range(500)]
+            socks = [rig.dealer(ctx, "stranger") for _ in range(500)]
             loud += [await _status_ms(rig) for _ in range(50)]
             for s in socks:
                 s.close(0)
@@ -88,7 +76,7 @@ async def test_denied_handshakes_are_counted_and_status_keeps_answering(rig: Sec
         await rig.wait_log(lambda e: e.get("event") == "log_suppressed"
                            and e.get("suppressed_event") == "curve_denied", after=start)
         after = len(log_events(rig.daemon))
-        last = _stranger_socket(ctx, rig)
+        last = rig.dealer(ctx, "stranger")
         mark = await rig.wait_log(lambda e: e.get("event") == "curve_denied", after=after)
         last.close(0)
     finally:
@@ -119,29 +107,12 @@ async def _status_ms(rig: SecRig) -> float:
 
 async def test_malformed_messages_are_rate_limited(rig: SecRig) -> None:
     ctx = zmq.Context()
-    from instruments.zmq_curve import load_keypair, load_public_key
-
-    bob = load_keypair(rig.keys.secret("bob"))
-    sock = ctx.socket(zmq.DEALER)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.curve_publickey, sock.curve_secretkey = bob.public, bob.secret or b""
-    sock.curve_serverkey = load_public_key(rig.keys.public("qacitsd"))
-    sock.connect(rig.daemon.ready["command"])
+    sock = rig.dealer(ctx, "bob")
     start = len(log_events(rig.daemon))
     n = 2000
-    def exchange() -> int:
-        answered = 0
-        for batch in range(n // 50):   # within the per-peer high-water mark (100)
-            for i in range(50):
-                sock.send_multipart([wire.TAG, b"{not json %d" % (batch * 50 + i)])
-            for _ in range(50):
-                if not sock.poll(30_000):
-                    return answered
-                sock.recv_multipart()
-                answered += 1
-        return answered
-    try:
-        assert await asyncio.to_thread(exchange) == n   # every one is answered
+    malformed = ([wire.TAG, b"{not json %d" % i] for i in range(n))
+    try:   # every one is answered
+        assert await asyncio.to_thread(exchange_batches, sock, malformed) == n
     finally:
         sock.close(0)
         ctx.term()

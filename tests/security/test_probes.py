@@ -20,19 +20,9 @@ from instruments import wire
 from instruments.errors import RemoteError
 from instruments.zmq_curve import CurveClient, KeyPair, load_keypair, load_public_key
 from qacitsd.client import DaemonClient, DaemonError, DaemonUnreachable, client_token, token_path
-from tests.security.conftest import SecRig, rss_mb
+from tests.security.conftest import SecRig, exchange_batches, rss_mb
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
-
-
-def _curve_socket(ctx: zmq.Context, rig: SecRig, who: str) -> zmq.Socket:
-    keys = load_keypair(rig.keys.secret(who))
-    sock = ctx.socket(zmq.DEALER)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.curve_publickey, sock.curve_secretkey = keys.public, keys.secret or b""
-    sock.curve_serverkey = load_public_key(rig.keys.public("qacitsd"))
-    sock.connect(rig.daemon.ready["command"])
-    return sock
 
 
 async def test_curve_refuses_plain_unknown_and_forged_keys_on_both_ports(rig: SecRig) -> None:
@@ -92,7 +82,7 @@ async def test_hostile_sizes_stay_bounded(rig: SecRig) -> None:
     before = rss_mb(pid)
     ctx = zmq.Context()
     try:
-        sock = _curve_socket(ctx, rig, "bob")
+        sock = rig.dealer(ctx, "bob")
         # JSON nested 100 000 deep: refused with an answer, no recursion
         deep = b'{"id": "x", "command": "ping", "args": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
         sock.send_multipart([wire.TAG, deep])
@@ -100,24 +90,12 @@ async def test_hostile_sizes_stay_bounded(rig: SecRig) -> None:
         reply = json.loads(sock.recv_multipart()[-1])
         assert reply["ok"] is False and reply["error"]["code"] in ("bad_message", "too_large")
         # 100 000 requests under distinct ids: the request memory is bounded
-        def pings() -> int:
-            got = 0
-            # batches of 50: within the daemon's per-peer high-water mark (100), beyond which
-            # a ROUTER drops replies rather than block
-            for _ in range(2000):
-                for _ in range(50):
-                    _rid, frames = wire.encode_request("ping", request_id=str(uuid.uuid4()))
-                    sock.send_multipart(frames)
-                for _ in range(50):
-                    if not sock.poll(30_000):
-                        return got
-                    sock.recv_multipart()
-                    got += 1
-            return got
-        assert await asyncio.to_thread(pings) == 100_000
+        pings = (wire.encode_request("ping", request_id=str(uuid.uuid4()))[1]
+                 for _ in range(100_000))
+        assert await asyncio.to_thread(exchange_batches, sock, pings) == 100_000
         sock.close(0)
         # a 100 MB frame: over the 1 MiB frame limit, the peer is disconnected before it is held
-        big = _curve_socket(ctx, rig, "bob")
+        big = rig.dealer(ctx, "bob")
         big.send(b"\x00" * 100_000_000, copy=False)
         status = await rig.client.request("status")   # the daemon answers meanwhile
         assert status["state"] in ("idle",)
