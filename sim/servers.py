@@ -614,17 +614,13 @@ def build_parser() -> argparse.ArgumentParser:
 async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scenario,
                 scenario_files: Mapping[str, Path] | None = None) -> int:
     """Bind the three servers, print the ready line, serve until SIGTERM/SIGINT."""
-    obs = Observatory(sim_config, scenario, profile=args.profile, time_scale=args.time_scale,
-                      scenario_files=scenario_files)
-    obs.world.prepare()   # "ready" means ready to expose at once
     limits = sim_config.limits
     endpoints = {
         "camera": args.camera_endpoint or sim_config.endpoints.camera,
         "telescope": args.telescope_endpoint or sim_config.endpoints.telescope,
         "control": args.control_endpoint or sim_config.endpoints.control,
     }
-    tables = {"camera": obs.camera_handlers(), "telescope": obs.telescope_handlers(),
-              "control": obs.control_handlers()}
+    # what is unsafe is refused before the World is built (seconds of optics)
     curve = bool(args.curve_secret_key)
     try:
         for name, endpoint in endpoints.items():
@@ -634,15 +630,20 @@ async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scena
                     "CURVE is off (--curve-secret-key): anyone could read the truth and move "
                     "the telescope")
             prepare_ipc(endpoint, curve=curve)
-    except BindRefusedError as exc:
+        keys = load_keypair(args.curve_secret_key) if curve else None
+    except (BindRefusedError, CurveError) as exc:
         sys.stderr.write(f"qacits-sim serve: {exc}\n")
         return 1
+    obs = Observatory(sim_config, scenario, profile=args.profile, time_scale=args.time_scale,
+                      scenario_files=scenario_files)
+    obs.world.prepare()   # "ready" means ready to expose at once
+    tables = {"camera": obs.camera_handlers(), "telescope": obs.telescope_handlers(),
+              "control": obs.control_handlers()}
     ctx = zmq.asyncio.Context()
-    keys = authenticator = None
-    if args.curve_secret_key:
+    authenticator = None
+    if keys is not None:
         # every port a CURVE server; the authenticator first, or nothing binds
         try:
-            keys = load_keypair(args.curve_secret_key)
             authenticator = await start_authenticator(ctx, args.curve_allowed_dir,
                                                       server="qacits-sim")
         except CurveError as exc:

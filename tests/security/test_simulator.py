@@ -4,6 +4,8 @@ and the daemon reaches both instruments by CURVE."""
 
 from __future__ import annotations
 
+import asyncio
+
 import pytest
 
 from instruments.errors import InstrumentTimeout
@@ -25,18 +27,21 @@ async def test_a_plain_or_unknown_client_gets_nothing_from_any_simulator_port(
     # a forger: the daemon's public key, without its secret
     forged = KeyPair(load_keypair(rig.keys.secret("qacitsd")).public, stranger.secret)
     sim_public = load_public_key(rig.keys.public("sim"))
-    for port in PORTS:
+    async def nothing_for(who: str, curve: CurveClient | None, port: str) -> None:
         command, args = WANTS[port]
+        client = RequestClient(rig.sim.ready[port], name=f"{who}-{port}", timeout_s=1.5,
+                               retries=0, curve=curve)
+        try:
+            with pytest.raises(InstrumentTimeout) as nothing:
+                await client.request(command, args)
+            assert not nothing.value.acked, (who, port)   # not even an acknowledgement
+        finally:
+            client.close()
+
+    await asyncio.gather(*(
+        nothing_for(who, curve, port) for port in PORTS
         for who, curve in (("plain", None), ("stranger", CurveClient(stranger, sim_public)),
-                           ("forger", CurveClient(forged, sim_public))):
-            client = RequestClient(rig.sim.ready[port], name=f"{who}-{port}", timeout_s=1.5,
-                                   retries=0, curve=curve)
-            try:
-                with pytest.raises(InstrumentTimeout) as nothing:
-                    await client.request(command, args)
-                assert not nothing.value.acked, (who, port)   # not even an acknowledgement
-            finally:
-                client.close()
+                           ("forger", CurveClient(forged, sim_public)))))
     # nothing moved; the denials are in the simulator's log
     after = (await rig.control.request("truth")).result["offsets_commanded_px"]
     assert after == before

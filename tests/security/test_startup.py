@@ -4,10 +4,13 @@ sessions; manual offsets have a cumulative limit; only a command that succeeds t
 from __future__ import annotations
 
 import asyncio
+import functools
 import os
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -31,38 +34,52 @@ def _daemon(tmp: Path, config: Path, *extra: str, env: dict[str, str] | None = N
                           env={**os.environ, **(env or {})})
 
 
+def _sim(*extra: str) -> subprocess.CompletedProcess[str]:
+    """qacits-sim serve run to its first failure."""
+    return subprocess.run([sys.executable, "-m", "sim.cli", "serve", "--profile", "fast",
+                           *extra], capture_output=True, text=True, timeout=120, cwd=ROOT)
+
+
+def _all(*runs: Callable[[], subprocess.CompletedProcess[str]]
+         ) -> list[subprocess.CompletedProcess[str]]:
+    """Run the refusals side by side (each one a process start)."""
+    with ThreadPoolExecutor(len(runs)) as pool:
+        return list(pool.map(lambda run: run(), runs))
+
+
 def test_a_network_endpoint_without_curve_is_refused(tmp_path: Path) -> None:
     config = launch.write_daemon_config(tmp_path / "qacitsd.toml", MOCKS)
-    for option, endpoint in (("--command-endpoint", "tcp://0.0.0.0:*"),
-                             ("--telemetry-endpoint", "tcp://*:0"),
-                             ("--command-endpoint", "ipc://@qacits-abstract")):
-        done = _daemon(tmp_path, config, option, endpoint)
+    *daemons, sim = _all(
+        *(functools.partial(_daemon, tmp_path, config, option, endpoint)
+          for option, endpoint in (("--command-endpoint", "tcp://0.0.0.0:*"),
+                                   ("--telemetry-endpoint", "tcp://*:0"),
+                                   ("--command-endpoint", "ipc://@qacits-abstract"))),
+        functools.partial(_sim, "--camera-endpoint", "tcp://0.0.0.0:0"))
+    for done in daemons:
         assert done.returncode == 2, done.stderr
         assert "can be reached from other machines" in done.stderr and "curve" in done.stderr
-    sim = subprocess.run([sys.executable, "-m", "sim.cli", "serve", "--profile", "fast",
-                          "--camera-endpoint", "tcp://0.0.0.0:0"],
-                         capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert sim.returncode == 1 and "CURVE is off" in sim.stderr
 
 
 def test_a_readable_secret_key_or_an_open_allow_list_is_refused(tmp_path: Path) -> None:
-    keys = launch.make_curve_keys(tmp_path / "curve")
-    config = launch.write_daemon_config(tmp_path / "qacitsd.toml",
-                                        {**MOCKS, "auth": keys.daemon_config()["auth"]})
-    os.chmod(keys.secret("qacitsd"), 0o644)
-    done = _daemon(tmp_path, config)
-    assert done.returncode == 1 and "mode 0644" in done.stderr and "chmod 600" in done.stderr
-    os.chmod(keys.secret("qacitsd"), 0o600)
-    os.chmod(keys.daemon_clients, 0o777)
-    done = _daemon(tmp_path, config)
-    assert done.returncode == 1 and "others could add a key" in done.stderr
-    os.chmod(keys.daemon_clients, 0o755)
-    os.chmod(keys.secret("sim"), 0o640)
-    sim = subprocess.run([sys.executable, "-m", "sim.cli", "serve", "--profile", "fast",
-                          "--camera-endpoint", "tcp://127.0.0.1:*", "--telescope-endpoint",
+    configs = []
+    for case in ("key", "dir", "sim"):   # one key layout per case: the three run side by side
+        keys = launch.make_curve_keys(tmp_path / case / "curve")
+        configs.append((keys, launch.write_daemon_config(
+            tmp_path / case / "qacitsd.toml", {**MOCKS, "auth": keys.daemon_config()["auth"]})))
+    (key_case, key_config), (dir_case, dir_config), (sim_case, _) = configs
+    os.chmod(key_case.secret("qacitsd"), 0o644)
+    os.chmod(dir_case.daemon_clients, 0o777)
+    os.chmod(sim_case.secret("sim"), 0o640)
+    readable, open_dir, sim = _all(
+        functools.partial(_daemon, tmp_path / "key", key_config),
+        functools.partial(_daemon, tmp_path / "dir", dir_config),
+        functools.partial(_sim, "--camera-endpoint", "tcp://127.0.0.1:*", "--telescope-endpoint",
                           "tcp://127.0.0.1:*", "--control-endpoint", "tcp://127.0.0.1:*",
-                          *keys.sim_args()], capture_output=True, text=True, timeout=120,
-                         cwd=ROOT)
+                          *sim_case.sim_args()))
+    assert readable.returncode == 1 and "mode 0644" in readable.stderr
+    assert "chmod 600" in readable.stderr
+    assert open_dir.returncode == 1 and "others could add a key" in open_dir.stderr
     assert sim.returncode == 1 and "mode 0640" in sim.stderr
 
 
