@@ -1217,7 +1217,10 @@ def _abort_args(p: argparse.ArgumentParser) -> None:
 
 
 def _abort_wire(args: argparse.Namespace) -> dict[str, Any]:
-    reason = " ".join(args.reason).strip() or f"abort by {client_identity()}"
+    try:
+        reason = " ".join(args.reason).strip() or f"abort by {client_identity()}"
+    except TokenError as exc:   # a $QACITS_OBSERVER that is not a name
+        raise UsageError(f"client token: {exc}") from None
     # the daemon's own limit: a longer reason would only come back as invalid_argument
     if len(reason) > MAX_REASON_CHARS:
         raise UsageError(f"reason is {len(reason)} characters long (at most "
