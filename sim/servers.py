@@ -26,10 +26,11 @@ import zmq
 import zmq.asyncio
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
-from instruments.wire import BUSY, UUID_PATTERN, new_request_id
+from instruments.wire import BUSY, UUID_PATTERN, is_local_endpoint, new_request_id
 from instruments.zmq_curve import CurveError, load_keypair, start_authenticator
+from instruments.zmq_guard import BindRefusedError, prepare_ipc, raise_fd_limit
 from instruments.zmq_server import Command, CommandError, RequestServer, Result, ServerRequest
-from qacitsd.runtime.logs import configure_logging, get_logger
+from qacitsd.runtime.logs import configure_logging, flush_suppressed, get_logger
 from qacitsd.runtime.sdnotify import Notifier, watchdog_pings
 from sim.clock import VirtualClock
 from sim.config import (
@@ -401,6 +402,10 @@ class Observatory:
                 event.set()   # at once, even before the handler task sees its cancellation
             if server.cancel(rid):
                 cancelled.append(rid)
+        # no longer in flight for the client from now: the abort's reply may reach it, and its
+        # next expose arrive, before the cancelled handler has run its cleanup (the render
+        # lock still keeps the two renders apart)
+        self._exposing.difference_update(cancelled)
         return cancelled
 
     async def abort(self, req: ServerRequest) -> dict[str, Any]:
@@ -631,23 +636,36 @@ def build_parser() -> argparse.ArgumentParser:
 async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scenario,
                 scenario_files: Mapping[str, Path] | None = None) -> int:
     """Bind the three servers, print the ready line, serve until SIGTERM/SIGINT."""
-    obs = Observatory(sim_config, scenario, profile=args.profile, time_scale=args.time_scale,
-                      scenario_files=scenario_files)
-    obs.world.prepare()   # "ready" means ready to expose at once
     limits = sim_config.limits
     endpoints = {
         "camera": args.camera_endpoint or sim_config.endpoints.camera,
         "telescope": args.telescope_endpoint or sim_config.endpoints.telescope,
         "control": args.control_endpoint or sim_config.endpoints.control,
     }
+    # what is unsafe is refused before the World is built (seconds of optics)
+    curve = bool(args.curve_secret_key)
+    try:
+        for name, endpoint in endpoints.items():
+            if not curve and not is_local_endpoint(endpoint):
+                raise BindRefusedError(
+                    f"the {name} endpoint {endpoint!r} can be reached from other machines and "
+                    "CURVE is off (--curve-secret-key): anyone could read the truth and move "
+                    "the telescope")
+            prepare_ipc(endpoint, curve=curve)
+        keys = load_keypair(args.curve_secret_key) if curve else None
+    except (BindRefusedError, CurveError) as exc:
+        sys.stderr.write(f"qacits-sim serve: {exc}\n")
+        return 1
+    obs = Observatory(sim_config, scenario, profile=args.profile, time_scale=args.time_scale,
+                      scenario_files=scenario_files)
+    obs.world.prepare()   # "ready" means ready to expose at once
     tables = {"camera": obs.camera_handlers(), "telescope": obs.telescope_handlers(),
               "control": obs.control_handlers()}
     ctx = zmq.asyncio.Context()
-    keys = authenticator = None
-    if args.curve_secret_key:
+    authenticator = None
+    if keys is not None:
         # every port a CURVE server; the authenticator first, or nothing binds
         try:
-            keys = load_keypair(args.curve_secret_key)
             authenticator = await start_authenticator(ctx, args.curve_allowed_dir,
                                                       server="qacits-sim")
         except CurveError as exc:
@@ -659,7 +677,9 @@ async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scena
             obs.servers[name] = RequestServer.bind(
                 ctx, endpoint, tables[name], name=name, hwm=limits.hwm,
                 max_message_bytes=limits.max_message_bytes, memory_size=limits.request_memory,
-                boot_id=obs.boot_id, curve=keys)
+                boot_id=obs.boot_id, curve=keys,
+                # a key removed from the allow-list is refused from its next request
+                authorize=authenticator.allow.is_allowed if authenticator else None)
     except OSError as exc:
         for server in obs.servers.values():
             server.socket.close(0)
@@ -686,7 +706,9 @@ async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scena
         notifier, interval, lambda: not any(t.done() for t in tasks)), name="watchdog")
         if interval else None)
     stopper = asyncio.create_task(stop.wait())
+    flusher = asyncio.create_task(_flush_logs(), name="log-flush")
     done, _ = await asyncio.wait([stopper, *tasks], return_when=asyncio.FIRST_COMPLETED)
+    flusher.cancel()
     notifier.stopping()
     if pinger is not None:
         pinger.cancel()
@@ -707,10 +729,18 @@ async def serve(args: argparse.Namespace, sim_config: SimConfig, scenario: Scena
     return code
 
 
+async def _flush_logs(every_s: float = 1.0) -> None:
+    """Report the counts of rate-limited log lines once their window is over."""
+    while True:
+        await asyncio.sleep(every_s)
+        flush_suppressed()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `qacits-sim serve`; returns the exit status."""
     args = build_parser().parse_args(argv)
     configure_logging(args.log_level)
+    raise_fd_limit()
     from sim.config import ConfigError, load_scenario, load_sim_config
 
     try:
