@@ -180,7 +180,7 @@ async def run(args: argparse.Namespace, say: Any) -> dict[str, Any]:
                               curve=keys.to_daemon())
         try:
             params = {"science.frames": args.frames, **args.params}
-            t_sky0 = await _virtual_time(sim.ready["control"])
+            t_sky0 = await _virtual_time(sim.ready["control"], keys)
             started: list[float] = []
             end = await _follow(client, params, say, started)
             wall_s = time.perf_counter() - started[0]
