@@ -20,11 +20,15 @@ CALIBRATION = "calibration"  # {sequence_id, vortex_center_px, psf_flux_dn_per_s
 FRAME = "frame"              # one per frame taken, with its estimate and correction; + Frame
 ESTIMATE = "estimate"        # {sequence_id, frame_number, kind, estimate}
 CORRECTION = "correction"    # {sequence_id, frame_number, correction}
-OFFSET = "offset"            # a telescope move that is not a loop correction (nods, manual)
+OFFSET = "offset"            # a telescope move that is not a loop correction (nods, manual,
+                             # the star's return)
+HEALTH = "health"            # an instrument's health changed: {instrument, state, previous, ...}
+TRANSPARENCY = "transparency"  # per science frame: the region flux against its first frames'
 FAULT = "fault"              # {sequence_id, reason, code, state}
 HEARTBEAT = "heartbeat"      # published by the server itself, 1 Hz
 
-TOPICS = (STATE, SEQUENCE, CALIBRATION, FRAME, ESTIMATE, CORRECTION, OFFSET, FAULT, HEARTBEAT)
+TOPICS = (STATE, SEQUENCE, CALIBRATION, FRAME, ESTIMATE, CORRECTION, OFFSET, FAULT, HEALTH,
+          TRANSPARENCY, HEARTBEAT)
 
 
 @dataclass(frozen=True)

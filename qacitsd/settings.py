@@ -89,6 +89,27 @@ class CalibrationParams(_Strict):
     glow_max_sigma_px: Float = Field(0.2, gt=0.0, le=10.0)
     psf_search_px: Float = Field(40.0, ge=5.0, le=200.0)
     psf_min_snr: Float = Field(20.0, gt=0.0, le=1e6)
+    # What a star's off-axis core can look like: a fit outside these is refused (a hot-pixel
+    # cluster, a cosmic ray, a defocused or saturated PSF).  The off-axis PSF through the
+    # Lyot stop has a FWHM of ≈ 1 λ/D_L.
+    psf_fwhm_lod: tuple[Float, Float] = (0.5, 2.0)
+    # How far the fitted PSF may sit from where the nod should have put it (the pointing
+    # after acquisition is within 1 λ/D_L; a misrotated mapping adds a few px).
+    psf_max_miss_lod: Float = Field(3.0, gt=0.0, le=10.0)
+    # The star's expected F_psf (DN/s, as calibration.json reports it: from the star's L′
+    # magnitude and the instrument's zero point, or an earlier night's calibration);
+    # 0 = not checked.  A measured F_psf more than psf_flux_factor away from it is refused.
+    expected_psf_flux_dn_per_s: Float = Field(0.0, ge=0.0, le=1e15)
+    psf_flux_factor: Float = Field(3.0, gt=1.0, le=1000.0)
+
+    @field_validator("psf_fwhm_lod")
+    @classmethod
+    def _fwhm_range(cls, value: tuple[float, float]) -> tuple[float, float]:
+        lo, hi = value
+        if not 0.0 < lo < hi <= 20.0:
+            raise ValueError(f"must be [low, high] λ/D_L with 0 < low < high ≤ 20, got "
+                             f"{list(value)}")
+        return value
 
 
 class OptimizationSettings(_Strict):
@@ -126,6 +147,10 @@ class ScienceSettings(_Strict):
     max_step_lod: Float = Field(0.07, gt=0.0, le=5.0)
     integral_limit_lod: Float = Field(0.5, gt=0.0, le=5.0)
     set_point_lod: Pair = (0.0, 0.0)
+    # F_psf measured again every this many minutes of sky time during science (the nod to
+    # the off-axis PSF position, one PSF frame, the nod back); 0 = never.  Transparency
+    # (cirrus) scales every estimate through F_psf.
+    psf_refresh_min: Float = Field(0.0, ge=0.0, le=1440.0)
 
     def law(self) -> PIParams:
         """The pure PI law's parameters."""
@@ -191,6 +216,17 @@ class DaemonSection(_Strict):
     heartbeat_s: Float = Field(1.0, gt=0.0, le=60.0)
     instrument: StrictStr = "NIRC2"         # FITS INSTRUME when the camera does not say
     lock_lease_s: Float = Field(600.0, gt=0.0, le=86_400.0)   # control lease between commands
+    # Instrument health: both instruments are pinged every health_interval_s, idle or not; a
+    # ping unanswered within health_timeout_s makes the instrument "down".  During a sequence
+    # an instrument that has not answered for instrument_margin_s is lost (a fault), and an
+    # exposure later than its expected duration by more than that is reported overdue.
+    health_interval_s: Float = Field(2.0, gt=0.0, le=600.0)
+    health_timeout_s: Float = Field(3.0, gt=0.0, le=600.0)
+    instrument_margin_s: Float = Field(10.0, gt=0.0, le=3600.0)
+    # SIGTERM: how long the running sequence may take to wind down (the exposure aborted,
+    # the frame being written finished, the star brought back); below systemd's
+    # TimeoutStopSec (60 s in systemd/qacitsd.service).
+    shutdown_s: Float = Field(30.0, gt=0.0, le=3600.0)
 
     @field_validator("command_endpoint", "telemetry_endpoint")
     @classmethod

@@ -114,7 +114,7 @@ def estimate_frame(
     level = _local_level(image, sky, mask, center_px, lod_px, checks.background_annulus_lod)
     area_px = math.pi * (model.outer_radius_lod * lod_px) ** 2
     region_flux = di.flux_inner + di.flux_outer - level * area_px / psf_flux_dn
-    peak = _peak_per_coadd(image, sky, mask, center_px, lod_px, model, coadds)
+    peak = star_peak_per_coadd(image, sky, mask, center_px, lod_px, model, coadds)
     if di.flagged:   # NaNs or bad pixels over too much of a region: nothing else is known
         return _refused(est.reason or "a region lost too much of its area to bad pixels",
                         est=est, di=di, region_flux=region_flux, peak=peak)
@@ -146,9 +146,11 @@ def _local_level(image: np.ndarray, sky: npt.ArrayLike | None, mask: npt.ArrayLi
     return level if n >= 16 else 0.0
 
 
-def _peak_per_coadd(image: np.ndarray, sky: npt.ArrayLike | None, mask: npt.ArrayLike | None,
-                    center_px: Vec2, lod_px: float, model: QacitsModel, coadds: int) -> float:
-    """The brightest pixel of the regions that the star made bright, per coadd (raw DN).
+def star_peak_per_coadd(image: np.ndarray, sky: npt.ArrayLike | None,
+                        mask: npt.ArrayLike | None, center_px: Vec2, lod_px: float,
+                        model: QacitsModel, coadds: int) -> float:
+    """The brightest pixel of the regions around `center_px` that the star made bright, per
+    coadd (raw DN): the coronagraphic core on the vortex, or the off-axis PSF's core.
 
     Saturation is per read, so the raw level counts; a pixel already as bright in the sky
     frame (a hot pixel the mask missed) is not the star's and is left out.
