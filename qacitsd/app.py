@@ -32,7 +32,6 @@ from qacitsd.settings import InstrumentSection, Settings, load_settings
 # Threads (FITS writes, fits, estimates) hold the GIL in bursts; the default 5 ms switch
 # interval would let one burst delay a `status` reply by that much.
 SWITCH_INTERVAL_S = 0.0005
-INSTRUMENT_CHECK_S = 5.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -170,7 +169,10 @@ async def run(settings: Settings) -> int:
         loop.add_signal_handler(sig, stop.set)
     serving = asyncio.create_task(server.serve(), name="qacitsd-serve")
     # Ready means bound and the instruments tried: a missing one is in `status`, not fatal.
-    instruments = await engine.check_instruments(INSTRUMENT_CHECK_S)
+    instruments = await engine.check_instruments()
+    # From now on both instruments are pinged, idle or running: status, watch and the
+    # heartbeat say what answered and when; a sequence whose instrument is lost faults.
+    health = asyncio.create_task(_pinger(engine), name="qacitsd-health")
     ready: dict[str, Any] = {
         "event": "ready", "command": server.bound_command, "telemetry": server.bound_telemetry,
         "pid": os.getpid(), "data_root": str(Path(settings.daemon.data_root).resolve()),
@@ -196,7 +198,9 @@ async def run(settings: Settings) -> int:
     notifier.stopping()
     if pinger is not None:
         pinger.cancel()
-    await engine.close()
+    await engine.close()   # the health pings go on meanwhile: the wind-down asks them
+    health.cancel()
+    await asyncio.gather(health, return_exceptions=True)
     serving.cancel()
     await asyncio.gather(serving, return_exceptions=True)
     await server.close()
@@ -208,6 +212,21 @@ async def run(settings: Settings) -> int:
     notifier.close()
     log.info("stopped", code=code)
     return code
+
+
+async def _pinger(engine: Any) -> None:
+    """The instrument health pings, for the daemon's life; a bug in them is logged, not fatal
+    (status then shows the instruments' answers growing old, never `ok` for ever)."""
+    log = get_logger("qacitsd.app")
+    while True:
+        try:
+            await engine.health.run()
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            log.error("health_pinger_failed", error=f"{type(exc).__name__}: {exc}",
+                      exc_info=True)
+            await asyncio.sleep(engine.health.interval_s)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,7 +5,8 @@ off-axis PSF and its flux, and the first offset onto the fitted centre.  optimiz
 corrected with a high gain until |T| stays below the threshold.  science: long frames, each
 followed by a proportional-integral correction.  measure_matrix: the command matrix from
 offsets along x and y.  The frame boundary is the checkpoint: `run.checkpoint()` is where pause
-and stop act; abort cancels the task wherever it is.
+and stop act; abort cancels the task wherever it is.  Every telescope move is labelled with its
+kind (qacitsd.moves): the engine undoes the nods of an excursion a phase leaves open.
 """
 
 from __future__ import annotations
@@ -21,9 +22,9 @@ import numpy as np
 from instruments.camera import Camera, CameraLimits
 from instruments.errors import InstrumentTimeout, RemoteError
 from instruments.frame import Frame
-from instruments.telescope import Telescope
+from instruments.telescope import OffsetResult, Telescope
 from qacitsd import events
-from qacitsd.calibration import CalibrationError, fit_glow, fit_psf
+from qacitsd.calibration import CalibrationError, PsfFit, fit_glow
 from qacitsd.core.control import (
     CommandMatrix,
     CommandMatrixFit,
@@ -39,14 +40,24 @@ from qacitsd.core.control import (
     travel_net,
     travel_window,
 )
-from qacitsd.core.estimator import psf_flux
 from qacitsd.core.measure import FrameChecks, FrameEstimate, estimate_frame
 from qacitsd.core.model import QacitsModel
 from qacitsd.core.plate import Plate
-from qacitsd.runtime.logs import bind
+from qacitsd.moves import moving
+from qacitsd.psf import (
+    PsfMeasurement,
+    PsfRefused,
+    check_flux_ratio,
+    fit_psf_near,
+    measure_off_axis_psf,
+    transparency,
+)
+from qacitsd.runtime.logs import bind, get_logger
 from qacitsd.settings import SafetySection, SequenceParams
 
 Vec2 = tuple[float, float]
+
+_log = get_logger("qacitsd.phases")
 
 
 class PhaseFault(Exception):  # noqa: N818 - it is what puts the daemon in its fault state
@@ -126,6 +137,10 @@ class Run:
     last_correction: dict[str, Any] | None = None
     phase_index: int = 0
     phase_total: int | None = None
+    psf_measured_s: float | None = None   # frame time of the latest F_psf measurement
+    psf_refresh_sky_s: float = 0.0        # sky time the F_psf refreshes took
+    transparency: dict[str, Any] | None = None
+    region_flux_reference: list[float] = field(default_factory=list)
 
     @property
     def lod_px(self) -> float:
@@ -177,16 +192,19 @@ async def emit_frame(run: Run, frame: Frame, kind: str, *, phase: str,
     }, frame=frame))
 
 
-async def nod(run: Run, dx_px: float, dy_px: float, why: str) -> None:
-    """A configured move (sky nod, to the PSF position): checked against safety.max_nod_px."""
+async def nod(run: Run, dx_px: float, dy_px: float, why: str, *, kind: str) -> OffsetResult:
+    """A configured move (sky nod, to the PSF position) of `kind` (qacitsd.moves): checked
+    against safety.max_nod_px, recorded in the sequence's ledger."""
     limit = run.safety.max_nod_px
     if not (math.isfinite(dx_px) and math.isfinite(dy_px)) or max(abs(dx_px), abs(dy_px)) > limit:
         raise PhaseFault("offset_refused", f"{why}: offset ({dx_px:+.1f}, {dy_px:+.1f}) px "
                          f"beyond safety.max_nod_px {limit:g}")
-    result = await run.telescope.offset(dx_px, dy_px)
+    with moving(kind, why):
+        result = await run.telescope.offset(dx_px, dy_px)
     await run.emit(events.Event(events.OFFSET, {
-        "sequence_id": run.sequence_id, "why": why, "offset_px": [dx_px, dy_px],
+        "sequence_id": run.sequence_id, "why": why, "kind": kind, "offset_px": [dx_px, dy_px],
         "position_px": list(result.position_px)}))
+    return result
 
 
 async def move_star(run: Run, u_lod: Vec2, why: str, *, loop: bool) -> dict[str, Any]:
@@ -291,7 +309,7 @@ async def calibrate(run: Run, *, measure_geometry: bool = False) -> Calibration:
     run.phase_index, run.phase_total = 0, 9 if measure_geometry else 5
     skies: dict[str, SkyFrame] = {}
     frames: dict[str, Frame] = {}
-    await nod(run, sky_dx, sky_dy, "sky nod: the star away from the vortex")
+    await nod(run, sky_dx, sky_dy, "sky nod: the star away from the vortex", kind="sky_nod")
     plan = (("psf", "psf_sky", (p.psf_itime_s, p.psf_coadds, p.psf_subarray, p.sampmode),
              nominal),
             ("optimization", "sky_optimization", (o.itime_s, o.coadds, o.subarray, o.sampmode),
@@ -325,26 +343,20 @@ async def calibrate(run: Run, *, measure_geometry: bool = False) -> Calibration:
 
     # The off-axis PSF, from the sky position to (vortex + psf offset).
     await run.checkpoint()
-    await nod(run, psf_dx - sky_dx, psf_dy - sky_dy, "to the off-axis PSF position")
+    await nod(run, psf_dx - sky_dx, psf_dy - sky_dy, "to the off-axis PSF position",
+              kind="to_psf")
     await configure(run, p.psf_itime_s, p.psf_coadds, p.psf_subarray, p.sampmode,
                     center_px=nominal)
     run.phase_index += 1
     psf_frame = await take(run, "psf")
-    _check_finite(psf_frame, "psf")
     psf_sky = skies["psf"]
-    if not psf_sky.matches(psf_frame):
-        raise PhaseFault("bad_frame", "the PSF frame and its sky differ in geometry")
-    image = np.asarray(psf_frame.pixels, dtype=np.float64) - psf_sky.pixels
-    psf = await _fit_psf(run, psf_frame, image, (center[0] + psf_dx, center[1] + psf_dy))
     try:
-        f_dn = await asyncio.to_thread(
-            psf_flux, image, psf.position_px, run.lod_px, radius_lod=run.model.psf_radius_lod,
-            sky_annulus_lod=run.model.psf_sky_annulus_lod, mask=psf_frame.mask)
-    except ValueError as exc:
-        raise PhaseFault("psf_flux", f"off-axis PSF flux: {exc}") from exc
-    if not (math.isfinite(f_dn) and f_dn > 0):
-        raise PhaseFault("psf_flux", f"off-axis PSF flux {f_dn:g} DN is not positive")
-    star = psf_frame.to_full_frame(*psf.position_px)
+        measured = await measure_psf(run, psf_frame, psf_sky,
+                                     (center[0] + psf_dx, center[1] + psf_dy))
+    except PhaseFault:   # the refused frame is kept: it shows what was refused
+        await emit_frame(run, psf_frame, "psf", phase="calibrating")
+        raise
+    psf, f_dn, star = measured.fit, measured.flux_dn, measured.star_px
     geometry: dict[str, Any] | None = None
     if measure_geometry:
         await emit_frame(run, psf_frame, "psf", phase="calibrating")
@@ -355,16 +367,20 @@ async def calibrate(run: Run, *, measure_geometry: bool = False) -> Calibration:
         glow={"width_px": glow.width_px, "amplitude_dn": glow.amplitude,
               "snr": glow.amplitude_snr, "reduced_chi2": glow.reduced_chi2},
         psf={"sigma_position_px": list(psf.sigma_position_px), "fwhm_px": psf.fwhm_px,
-             "peak_dn": psf.peak, "flux_dn": f_dn, "exptime_s": psf_frame.exptime_s})
+             "peak_dn": psf.peak, "peak_per_coadd_dn": measured.peak_per_coadd_dn,
+             "flux_dn": f_dn, "exptime_s": psf_frame.exptime_s})
     if geometry is not None:
         cal.psf["geometry"] = geometry
     run.calibration = cal
+    run.psf_measured_s = psf_frame.start_s
     if geometry is None:
         await emit_frame(run, psf_frame, "psf", phase="calibrating")
 
     # The first offset: the star onto the fitted centre.
     u = ((center[0] - star[0]) / run.lod_px, (center[1] - star[1]) / run.lod_px)
-    first = await move_star(run, u, "first offset onto the fitted vortex centre", loop=False)
+    why = "first offset onto the fitted vortex centre"
+    with moving("first_offset", why):
+        first = await move_star(run, u, why, loop=False)
     if not first["applied"]:
         raise PhaseFault("offset_refused", f"first offset onto the vortex: {first['refused']}")
     await run.emit(events.Event(events.CALIBRATION, {
@@ -374,16 +390,30 @@ async def calibrate(run: Run, *, measure_geometry: bool = False) -> Calibration:
     return cal
 
 
-async def _fit_psf(run: Run, frame: Frame, image: np.ndarray, guess_full_px: Vec2) -> Any:
+async def _fit_psf(run: Run, frame: Frame, image: np.ndarray, guess_full_px: Vec2) -> PsfFit:
     """The off-axis PSF's position in `frame`, sky-subtracted as `image` (PhaseFault if
     refused)."""
-    p = run.params.calibration
     try:
-        return await asyncio.to_thread(fit_psf, image, frame.from_full_frame(*guess_full_px),
-                                       mask=frame.mask, search_px=p.psf_search_px,
-                                       lod_px=run.lod_px, min_snr=p.psf_min_snr)
-    except CalibrationError as exc:
-        raise PhaseFault(f"psf_{exc.reason}", f"off-axis PSF: {exc}") from exc
+        return await asyncio.to_thread(fit_psf_near, frame, image, guess_full_px,
+                                       run.params.calibration, run.lod_px)
+    except PsfRefused as exc:
+        raise PhaseFault(exc.code, exc.reason) from exc
+
+
+async def measure_psf(run: Run, frame: Frame, sky: SkyFrame, expected_full_px: Vec2
+                      ) -> PsfMeasurement:
+    """The off-axis PSF of `frame` measured and checked (qacitsd.psf), off the event loop;
+    PhaseFault when it cannot be trusted."""
+    _check_finite(frame, "psf")
+    if not sky.matches(frame):
+        raise PhaseFault("bad_frame", "the PSF frame and its sky differ in geometry")
+    try:
+        return await asyncio.to_thread(
+            measure_off_axis_psf, frame, sky.pixels, expected_full_px,
+            params=run.params.calibration, limits=run.limits, lod_px=run.lod_px,
+            model=run.model)
+    except PsfRefused as exc:
+        raise PhaseFault(exc.code, exc.reason) from exc
 
 
 async def _psf_geometry(run: Run, sky: SkyFrame, star0: Vec2, t0_s: float) -> dict[str, Any]:
@@ -399,7 +429,8 @@ async def _psf_geometry(run: Run, sky: SkyFrame, star0: Vec2, t0_s: float) -> di
     here = (0.0, 0.0)
     for target in ((d, 0.0), (0.0, d), (-d, 0.0), (0.0, -d)):
         await run.checkpoint()
-        await nod(run, target[0] - here[0], target[1] - here[1], "PSF nod (mapping geometry)")
+        await nod(run, target[0] - here[0], target[1] - here[1], "PSF nod (mapping geometry)",
+                  kind="psf_nod")
         here = target
         run.phase_index += 1
         frame = await take(run, "psf")
@@ -412,7 +443,7 @@ async def _psf_geometry(run: Run, sky: SkyFrame, star0: Vec2, t0_s: float) -> di
         measured.append((pos[0] / run.lod_px, pos[1] / run.lod_px))
         times.append(frame.start_s)
         await emit_frame(run, frame, "psf", phase="calibrating")
-    await nod(run, -here[0], -here[1], "back to the off-axis PSF position")
+    await nod(run, -here[0], -here[1], "back to the off-axis PSF position", kind="psf_back")
     try:
         fit_m = fit_command_matrix(np.array(commanded), np.array(measured), lod_px=run.lod_px,
                                    times_s=np.array(times))
@@ -492,6 +523,7 @@ async def science(run: Run) -> None:
                   "deadband_lod": s.deadband_lod, "max_step_lod": s.max_step_lod}
     while not s.frames or run.science_done < s.frames:
         await run.checkpoint()
+        await psf_upkeep(run)
         run.phase_index = run.science_done + 1
         frame = await take(run, "science")
         result = await estimate(run, frame, "science")
@@ -522,6 +554,82 @@ async def science(run: Run) -> None:
             raise PhaseFault("unhealthy", f"science: {fault}")
 
 
+async def psf_upkeep(run: Run) -> None:
+    """Between two science frames: the transparency followed (the region flux against
+    F_psf), and F_psf measured again once science.psf_refresh_min of sky time has passed."""
+    await _follow_transparency(run)
+    minutes = run.params.science.psf_refresh_min
+    if minutes <= 0 or run.calibration is None or run.psf_measured_s is None:
+        return
+    if run.last_frame_s - run.psf_measured_s >= 60.0 * minutes:
+        await refresh_psf(run)
+
+
+async def _follow_transparency(run: Run) -> None:
+    """The latest science frame's region flux against the first frames' (qacitsd.psf)."""
+    if run.science_done == 0:   # the latest estimate is still optimisation's
+        return
+    seen = transparency(run.region_flux_reference, run.last_estimate)
+    if seen is None:
+        return
+    cal = run.calibration
+    run.transparency = {"frame_number": run.frame_number, **seen,
+                        "psf_flux_dn_per_s": cal.psf_flux_dn_per_s if cal else None}
+    await run.emit(events.Event(events.TRANSPARENCY, {"sequence_id": run.sequence_id,
+                                                      **run.transparency}))
+
+
+async def refresh_psf(run: Run) -> dict[str, Any]:
+    """F_psf again: the nod to the off-axis PSF position, one PSF frame, the nod back.
+
+    A PSF the checks refuse (measure_psf) leaves F_psf as it was and is reported; a measured
+    F_psf is also refused beyond calibration.psf_flux_factor of the one in force (a cloud
+    passing during that frame).  The sky time taken (two settles and the frame) is counted
+    in `run.psf_refresh_sky_s`.  If anything fails on the way, the nod is undone by the
+    engine like every excursion.
+    """
+    cal = run.calibration
+    assert cal is not None
+    p, s = run.params.calibration, run.params.science
+    dx, dy = p.psf_offset_px
+    before = cal.psf_flux_dn_per_s
+    away = await nod(run, dx, dy, "F_psf refresh: to the off-axis PSF position",
+                     kind="psf_refresh")
+    await configure(run, p.psf_itime_s, p.psf_coadds, p.psf_subarray, p.sampmode,
+                    center_px=run.nominal_center_px)
+    frame = await take(run, "psf")
+    record: dict[str, Any] = {"accepted": False, "psf_flux_before_dn_per_s": before,
+                              "frame_number": run.frame_number, "t_s": frame.start_s}
+    expected = (cal.vortex_center_px[0] + dx, cal.vortex_center_px[1] + dy)
+    try:
+        m = await measure_psf(run, frame, cal.skies["psf"], expected)
+        rate = m.rate_dn_per_s(frame.exptime_s)
+        record.update(psf_flux_dn_per_s=rate, ratio=rate / before,
+                      psf_position_px=list(m.star_px), fwhm_px=m.fit.fwhm_px)
+        check_flux_ratio(rate, before, p.psf_flux_factor, "the one in force",
+                         "kept, a cloud may have passed")
+    except (PhaseFault, PsfRefused) as exc:
+        record.update(code=exc.code, reason=exc.reason)
+    else:
+        record["accepted"] = True
+        cal.psf_flux_dn_per_s = rate
+        cal.psf.update(flux_dn=m.flux_dn, exptime_s=frame.exptime_s, fwhm_px=m.fit.fwhm_px)
+    run.psf_measured_s = frame.start_s   # a refused one too: the schedule goes on
+    await emit_frame(run, frame, "psf", phase="science")
+    back = await nod(run, -dx, -dy, "F_psf refresh: back onto the vortex",
+                     kind="psf_refresh_back")
+    await configure(run, s.itime_s, s.coadds, s.subarray, s.sampmode)
+    sky_s = away.settle_s + (frame.duration_s or frame.exptime_s) + back.settle_s
+    run.psf_refresh_sky_s += sky_s
+    record["sky_s"] = sky_s
+    (_log.info if record["accepted"] else _log.warning)("psf_refresh", **record)
+    await run.emit(events.Event(events.CALIBRATION, {
+        "sequence_id": run.sequence_id, **cal.as_dict(),
+        "command_matrix_px_per_lod": [list(r) for r in run.command_matrix().px_per_lod],
+        "psf_refresh": record}))
+    return record
+
+
 async def measure_matrix(run: Run) -> CommandMatrix:
     """Offsets of ±step λ/D_L along x and y from the centre → the loop's 2×2 response.
 
@@ -540,7 +648,8 @@ async def measure_matrix(run: Run) -> CommandMatrix:
     here = (0.0, 0.0)
     # the points are commanded in detector px: whatever matrix is in force does not steer them
     for target in points:
-        await nod(run, target[0] - here[0], target[1] - here[1], "command-matrix point")
+        await nod(run, target[0] - here[0], target[1] - here[1], "command-matrix point",
+                  kind="matrix_point")
         here = target
         for _ in range(m.frames_per_point):
             await run.checkpoint()
@@ -553,7 +662,7 @@ async def measure_matrix(run: Run) -> CommandMatrix:
                 commanded.append(target)
                 measured.append(result.tt_lod)
                 times.append(frame.start_s)
-    await nod(run, -here[0], -here[1], "back to the centre")
+    await nod(run, -here[0], -here[1], "back to the centre", kind="matrix_back")
     try:
         fit = fit_command_matrix(np.array(commanded), np.array(measured), lod_px=run.lod_px,
                                  times_s=np.array(times))

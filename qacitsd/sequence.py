@@ -1,10 +1,18 @@
-"""The engine: runs core/states.py's table, owns pause/stop/abort, runs the phases, emits events."""
+"""The engine: runs core/states.py's table, owns pause/stop/abort, runs the phases, emits events.
+
+The engine hands the phases the camera and the telescope behind their guards: every move is
+recorded in the sequence's ledger (qacitsd.moves) and every exposure timed for the health
+monitor (qacitsd.health).  However a sequence ends (completed, stopped, aborted, a fault,
+SIGTERM), it ends through one wind-down: no move but the return is sent from then on, the star
+is brought back from an excursion the sequence began (unless the telescope restarted or the
+operator said `abort --leave`), and the state follows.
+"""
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
+import socket
 import time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
@@ -13,16 +21,21 @@ from typing import Any
 
 from instruments.camera import Camera
 from instruments.errors import InstrumentError, InstrumentRestarted
-from instruments.ping_all import ping_all
 from instruments.telescope import Telescope
 from qacitsd import events, phases
 from qacitsd.core.control import CommandMatrix
 from qacitsd.core.model import QacitsModel
 from qacitsd.core.states import IllegalTransition, State, Trigger, next_state
+from qacitsd.health import ExposureRefused, HealthMonitor, WatchedCamera
+from qacitsd.moves import RETURN, GuardedTelescope, MoveLedger, MoveRefused
 from qacitsd.runtime.logs import bind, get_logger
 from qacitsd.settings import Settings, SettingsError, flatten, with_overrides
 
 ABORT_CAMERA_TIMEOUT_S = 10.0
+SHUTDOWN_CAMERA_WAIT_S = 2.0
+RETURN_TINY_PX = 1e-3          # a return smaller than this is not sent
+
+Ending = tuple[str, str, tuple[str, str] | None]   # outcome, reason, (fault code, reason)
 
 
 class EngineError(Exception):
@@ -43,8 +56,16 @@ class Engine:
     def __init__(self, *, camera: Camera, telescope: Telescope, settings: Settings,
                  model: QacitsModel, subscribers: Sequence[events.Subscriber] = (),
                  version: str = "") -> None:
-        self.camera = camera
-        self.telescope = telescope
+        d = settings.daemon
+        self.raw_camera = camera          # the camera abort goes straight to it, always
+        self.telescope = GuardedTelescope(telescope, gate=self._move_gate,
+                                          answered=lambda: self.health.answered("telescope"))
+        self.health = HealthMonitor({"camera": camera, "telescope": self.telescope},
+                                    interval_s=d.health_interval_s,
+                                    timeout_s=d.health_timeout_s, margin_s=d.instrument_margin_s)
+        self.camera = WatchedCamera(camera, self.health, gate=self._exposure_gate)
+        self.health.on_change.append(self._health_changed)
+        self.health.on_round.append(self._health_round)
         self.settings = settings
         self.model = model
         self.subscribers = list(subscribers)
@@ -55,15 +76,19 @@ class Engine:
         self.calibration: phases.Calibration | None = None
         self.matrix: CommandMatrix | None = None
         self.matrix_fit: dict[str, Any] | None = None
-        self.instruments: dict[str, dict[str, Any]] = {}
         self.state_listeners: list[StateListener] = []
         self.data_dir_source: Callable[[], str | None] = lambda: None
         self._run: phases.Run | None = None
-        self._task: asyncio.Task[None] | None = None
+        self._task: asyncio.Task[None] | None = None    # the sequence: its work, then its end
+        self._work: asyncio.Task[None] | None = None    # the work alone: what an abort cancels
         self._kind = ""
         self._previous: State | None = None
         self._resume = asyncio.Event()
         self._stop = False
+        self._ending: Ending | None = None      # set: the sequence is winding down
+        self._leave = False                     # abort --leave: the star stays where it is
+        self._abort: dict[str, Any] | None = None
+        self._camera_abort: asyncio.Task[None] | None = None
         self._fault: dict[str, Any] | None = None
         self._last_outcome: dict[str, Any] | None = None
         self._started_mono = time.monotonic()
@@ -72,6 +97,8 @@ class Engine:
     # ------------------------------------------------------------------ events and states
     async def emit(self, event: events.Event) -> None:
         """Hand an event to every subscriber in order (an archive failure propagates)."""
+        if event.topic == events.FRAME:
+            self._note_converged(event.data)
         for sub in self.subscribers:
             await sub.handle(event)
 
@@ -81,18 +108,31 @@ class Engine:
         except Exception as exc:   # a report about a failure must not fail in turn
             self._log.error("emit_failed", topic=event.topic, error=str(exc))
 
-    async def _trigger(self, trigger: Trigger, reason: str = "") -> State:
+    def _can(self, trigger: Trigger) -> bool:
+        try:
+            next_state(self.state, trigger, previous=self._previous or State.SCIENCE)
+        except IllegalTransition:
+            return False
+        return True
+
+    async def _trigger(self, trigger: Trigger, reason: str = "",
+                       extra: Mapping[str, Any] | None = None) -> State:
         before = self.state
         after = next_state(before, trigger, previous=self._previous)
         self.state = after
         if trigger in (Trigger.RESUME, Trigger.FINISHED, Trigger.ABORT, Trigger.STOP):
             self._previous = None
         data = {"state": after.value, "previous": before.value, "trigger": trigger.value,
-                "reason": reason, "sequence_id": self._run.sequence_id if self._run else None}
+                "reason": reason, "sequence_id": self._run.sequence_id if self._run else None,
+                **(extra or {})}
         self._log.info("state", **data)
         for listener in self.state_listeners:
-            with contextlib.suppress(Exception):
+            try:
                 listener(after, data)
+            except Exception as exc:   # a listener (systemd's STATUS=) must not stop the state
+                self._log.error("state_listener_failed", state=after.value,
+                                listener=getattr(listener, "__qualname__", repr(listener)),
+                                error=f"{type(exc).__name__}: {exc}", exc_info=True)
         await self._emit_quietly(events.Event(events.STATE, data))
         return after
 
@@ -101,6 +141,27 @@ class Engine:
             next_state(self.state, trigger, previous=self._previous or State.SCIENCE)
         except IllegalTransition as exc:
             raise EngineError("illegal_transition", str(exc)) from None
+
+    def _running(self) -> bool:
+        return self._task is not None and not self._task.done()
+
+    # ------------------------------------------------------------------ the guards
+    def _move_gate(self, kind: str) -> str | None:
+        """Why a move of `kind` may not be sent now (None: it may)."""
+        if kind == RETURN:
+            return None
+        if self._ending is not None:
+            return f"the sequence is ending ({self._ending[0]}): no move but the return"
+        if self.state is State.ABORTING:
+            return "aborting: no move but the return"
+        if self._running() and (self._stop or self.state is State.STOPPING):
+            return "stopping: no move but the return"
+        return None
+
+    def _exposure_gate(self) -> str | None:
+        if self._ending is not None or self.state is State.ABORTING:
+            return "the sequence is ending: no new exposure"
+        return None
 
     # ------------------------------------------------------------------ commands
     async def start(self, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -116,6 +177,14 @@ class Engine:
         """Measure the command matrix (calibrating and centring first when needed)."""
         return await self._begin("calibrate_matrix", Trigger.CALIBRATE_MATRIX, overrides)
 
+    async def _instruments_answer(self, what: str) -> None:
+        """Ping both instruments now; refuse `what` at once when one does not answer."""
+        health = await self.health.check()
+        down = [f"{name} ({h['endpoint']}): {h.get('error') or 'no answer'}"
+                for name, h in health.items() if not h["ok"]]
+        if down:
+            raise EngineError("instrument", f"not {what}: {'; '.join(down)}")
+
     async def _begin(self, kind: str, trigger: Trigger,
                      overrides: Mapping[str, Any] | None) -> dict[str, Any]:
         self._check(trigger)
@@ -123,6 +192,8 @@ class Engine:
             params = with_overrides(self.params, overrides or {}, self.settings.safety)
         except SettingsError as exc:
             raise EngineError("invalid_argument", str(exc)) from None
+        await self._instruments_answer("started")
+        self._check(trigger)   # the pings took a moment: another start may have won
         sequence_id = str(uuid.uuid4())
         self._run = phases.Run(
             camera=self.camera, telescope=self.telescope, params=params,
@@ -132,14 +203,18 @@ class Engine:
             state=lambda: self.state.value, stopping=self._stopping,
             calibration=self.calibration if params.reuse_calibration else None,
             matrix=self.matrix)
+        self.telescope.ledger = None   # the body opens this sequence's ledger
         self._kind = kind
         self._stop = False
         self._fault = None
+        self._ending = None
+        self._leave = False
+        self._abort = None
         await self._emit_quietly(events.Event(events.SEQUENCE, {
             "event": "start", "sequence_id": sequence_id, "kind": kind,
             "params": flatten(params), "started_wall_utc": datetime.now(UTC).isoformat()}))
         await self._trigger(trigger, f"{kind} requested")
-        self._task = asyncio.create_task(self._body(kind, resumed=False), name=f"qacitsd-{kind}")
+        self._launch(kind, resumed=False)
         return {"sequence_id": sequence_id, "kind": kind, "state": self.state.value}
 
     async def pause(self) -> dict[str, Any]:
@@ -158,11 +233,18 @@ class Engine:
                 raise EngineError("no_calibration", (
                     "resume after this fault needs a sequence with a calibration; abort it "
                     "and start a new one"))
+            ledger = self.telescope.ledger
+            if ledger is not None and ledger.excursion is not None:
+                exc = ledger.excursion
+                raise EngineError("star_away", (
+                    f"the star is still away from the vortex since the {exc.opened_by} "
+                    f"(it could not be brought back): `qacits return` first, or abort"))
+            await self._instruments_answer("resumed")
             await self._trigger(Trigger.RESUME, "operator, after a fault")
             self._fault = None
             self._stop = False
-            self._task = asyncio.create_task(self._body(self._kind, resumed=True),
-                                             name="qacitsd-resume")
+            self._ending = None
+            self._launch(self._kind, resumed=True)
         else:
             await self._trigger(Trigger.RESUME, "operator")
             self._resume.set()
@@ -174,25 +256,36 @@ class Engine:
         await self._trigger(Trigger.STOP, "operator")
         self._stop = True
         self._resume.set()
-        if self._task is None or self._task.done():
+        if not self._running():
             await self._end("stopped", "operator")
         return {"state": self.state.value}
 
-    async def abort(self, reason: str = "") -> dict[str, Any]:
-        """End the sequence now: the exposure in flight is aborted, nothing more moves."""
+    async def abort(self, reason: str = "", *, operator: str = "", host: str = "",
+                    leave: bool = False) -> dict[str, Any]:
+        """End the sequence now: answered at once; the camera abort is sent and the task
+        cancelled without waiting for either; nothing moves but the star's return."""
         self._check(Trigger.ABORT)
-        self._log.warning("abort", reason=reason)
-        await self._trigger(Trigger.ABORT, reason or "operator")
-        task = self._task
-        if task is not None and not task.done():
-            # the camera first: the exposure in flight ends now, its expose raises "aborted"
-            await self._abort_camera()
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
-        else:
-            await self._end("aborted", reason or "operator")
-        return {"state": self.state.value}
+        reason = reason or "operator"
+        info = {"operator": operator or "unknown", "host": host, "reason": reason,
+                "leave": leave, "requested_utc": datetime.now(UTC).isoformat()}
+        self._abort = info
+        self._log.warning("abort", **info)
+        await self._trigger(Trigger.ABORT, reason, extra={
+            "operator": info["operator"], "host": host, "leave": leave})
+        ledger = self.telescope.ledger
+        away = ledger.excursion.as_dict(ledger.position_px) if (
+            ledger is not None and ledger.excursion is not None) else None
+        if self._running():
+            self._leave = self._leave or leave
+            if self._ending is None:   # not already winding down (a fault, SIGTERM)
+                self._ending = ("aborted", reason, None)
+                self._start_camera_abort()
+                self._cancel_work()
+            return {"state": self.state.value, "away": away,
+                    "star": ("left where it is" if leave else
+                             "returning" if away is not None else "not away")}
+        await self._end("aborted", reason)
+        return {"state": self.state.value, "away": away}
 
     async def offset(self, dx_px: float, dy_px: float) -> dict[str, Any]:
         """A manual telescope offset (detector px), allowed when no sequence is moving it."""
@@ -203,14 +296,58 @@ class Engine:
             raise EngineError("invalid_argument", "offset must be finite")
         if max(abs(dx_px), abs(dy_px)) > limit:
             raise EngineError("offset_refused", (
-                f"offset ({dx_px:+.2f}, {dy_px:+.2f}) px beyond safety.max_offset_px {limit:g}"))
+                f"offset ({dx_px:+.2f}, {dy_px:+.2f}) px beyond safety.max_offset_px {limit:g}"
+                "; `qacits return` takes the star back to the last converged position"))
         try:
-            result = await self.telescope.offset(dx_px, dy_px)
+            result = await self.telescope.move(dx_px, dy_px, kind="manual", why="manual offset")
+        except MoveRefused as exc:
+            raise EngineError("busy", str(exc)) from None
         except InstrumentError as exc:
             raise EngineError("instrument", str(exc)) from exc
-        data = {"why": "manual", "offset_px": [dx_px, dy_px],
+        data = {"why": "manual", "kind": "manual", "offset_px": [dx_px, dy_px],
                 "position_px": list(result.position_px),
                 "sequence_id": self._run.sequence_id if self._run else None}
+        await self._emit_quietly(events.Event(events.OFFSET, data))
+        return data
+
+    async def return_star(self) -> dict[str, Any]:
+        """`qacits return`: the star back to the last sequence's converged position (or where
+        it was before that sequence's first move), within safety.max_nod_px."""
+        if self.state not in (State.IDLE, State.FAULT):
+            raise EngineError("busy", (
+                f"no return while {self.state.value}: a paused sequence would go on from "
+                "wherever the star is; abort it (its nods are undone) or resume it"))
+        ledger = self.telescope.ledger
+        if ledger is None:
+            raise EngineError("no_sequence", "no sequence has moved the telescope since the "
+                                             "daemon started: there is nowhere to return to")
+        restarted = ("the telescope restarted since sequence "
+                     f"{ledger.sequence_id}: the positions it held are lost; point by hand")
+        if ledger.restarted:
+            raise EngineError("instrument", restarted)
+        try:
+            here = await self.telescope.position()
+        except InstrumentRestarted:
+            raise EngineError("instrument", restarted) from None
+        except InstrumentError as exc:
+            raise EngineError("instrument", f"telescope position unknown: {exc}") from exc
+        target, what = ledger.return_target()
+        dx, dy = target[0] - here[0], target[1] - here[1]
+        limit = self.settings.safety.max_nod_px
+        if max(abs(dx), abs(dy)) > limit:
+            raise EngineError("offset_refused", (
+                f"the return to {what} ({dx:+.1f}, {dy:+.1f}) px is beyond safety.max_nod_px "
+                f"{limit:g}"))
+        try:
+            result = await self.telescope.move(dx, dy, kind=RETURN,
+                                               why=f"qacits return: to {what}")
+        except InstrumentError as exc:
+            raise EngineError("instrument", str(exc)) from exc
+        data = {"why": f"return to {what}", "kind": RETURN, "offset_px": [dx, dy],
+                "target_px": list(target), "position_px": list(result.position_px),
+                "target": what, "sequence_id": ledger.sequence_id}
+        ledger.returned = {"outcome": "done", "by": "qacits return", **data}
+        self._log.warning("star_returned", **data)
         await self._emit_quietly(events.Event(events.OFFSET, data))
         return data
 
@@ -230,16 +367,20 @@ class Engine:
         except SettingsError as exc:
             raise EngineError("invalid_argument", str(exc)) from None
         new = flatten(self.params)
-        running = self._task is not None and not self._task.done()
         return {"params": {k: new[k] for k in values},
-                "applies": "from the next sequence" if running else "to the next sequence"}
+                "applies": "from the next sequence" if self._running() else
+                           "to the next sequence"}
 
     # ------------------------------------------------------------------ the sequence task
     def _stopping(self) -> bool:
-        return self._stop or self.state in (State.STOPPING, State.ABORTING)
+        return (self._stop or self._ending is not None
+                or self.state in (State.STOPPING, State.ABORTING))
 
     async def _checkpoint(self) -> None:
         """The frame boundary: stop and pause act here."""
+        if self._ending is not None or self.state is State.ABORTING:
+            self._cancel_work()   # the abort's cancellation may not have landed yet: meet it
+            await asyncio.sleep(0)
         if self._stop:
             raise phases.StopRequested
         if self.state is State.PAUSING:
@@ -249,104 +390,249 @@ class Engine:
             if self._stop:
                 raise phases.StopRequested
 
+    def _launch(self, kind: str, *, resumed: bool) -> None:
+        """The sequence's two tasks: the work, and the one that ends it however the work ends
+        (a work cancelled before its first step has run included)."""
+        work = asyncio.create_task(self._body(kind, resumed=resumed), name=f"qacitsd-{kind}")
+        self._work = work
+        self._task = asyncio.create_task(self._finish(work), name=f"qacitsd-{kind}-end")
+
+    def _cancel_work(self) -> None:
+        if self._work is not None and not self._work.done():
+            self._work.cancel()
+
+    async def _finish(self, work: asyncio.Task[None]) -> None:
+        run = self._run
+        assert run is not None
+        bind(sequence_id=run.sequence_id, kind=self._kind)
+        ending: Ending = ("completed", "", None)
+        try:
+            await work
+        except asyncio.CancelledError:
+            if not work.cancelled():   # this task itself is being cancelled: go with it
+                raise
+            ending = self._ending or ("aborted", "cancelled", None)
+        except phases.StopRequested:
+            ending = self._ending or ("stopped", "operator", None)
+        except (MoveRefused, ExposureRefused) as exc:
+            ending = self._ending or (("stopped", "operator", None) if self._stop else
+                                      ("aborted", str(exc), None))
+        except phases.PhaseFault as exc:
+            ending = self._ending or ("fault", exc.reason, (exc.code, exc.reason))
+        except InstrumentError as exc:
+            reason = str(exc)
+            ending = self._ending or ("fault", reason, (_instrument_code(exc), reason))
+        except Exception as exc:   # the archive (disk full) or a bug: stop moving, tell
+            code = getattr(exc, "code", None) or type(exc).__name__
+            self._log.exception("sequence_failed", error=str(exc))
+            reason = f"{type(exc).__name__}: {exc}"
+            ending = self._ending or ("fault", reason, (str(code), reason))
+        else:
+            ending = self._ending or ending
+        await self._wind_down(run, ending)
+
     async def _body(self, kind: str, *, resumed: bool) -> None:
         run = self._run
         assert run is not None
         bind(sequence_id=run.sequence_id, kind=kind)   # every log line of this task
-        try:
-            await self._after_restart_check()
-            if kind == "sequence":
-                if not resumed:
-                    if run.calibration is None:
-                        self.calibration = await phases.calibrate(run)
-                    await self._trigger(Trigger.CALIBRATED, "calibration done")
-                await phases.optimize(run)
-                await self._trigger(Trigger.CONVERGED, "optimisation converged")
-                await phases.science(run)
-            elif kind == "calibrate":
-                self.calibration = await phases.calibrate(run)
-            else:   # calibrate_matrix: the star must sit on a calibrated centre first
+        await self._open_ledger(run, resumed=resumed)
+        if kind == "sequence":
+            if not resumed:
                 if run.calibration is None:
-                    self.calibration = await phases.calibrate(run, measure_geometry=True)
-                await phases.optimize(run)
-                self.matrix = await phases.measure_matrix(run)
-                self.matrix_fit = run.matrix_fit
-            await self._end("completed", "")
-        except phases.StopRequested:
-            await self._end("stopped", "operator")
-        except asyncio.CancelledError:
-            if self.state is not State.ABORTING:   # cancelled from outside: abort the camera
-                await self._abort_camera()
-            await self._end("aborted", "aborted")
-            raise
-        except phases.PhaseFault as exc:
-            await self._to_fault(exc.code, exc.reason)
-        except InstrumentError as exc:
-            await self._to_fault(_instrument_code(exc), str(exc))
-        except Exception as exc:   # the archive (disk full) or a bug: stop moving, tell
-            code = getattr(exc, "code", None) or type(exc).__name__
-            self._log.exception("sequence_failed", error=str(exc))
-            await self._to_fault(str(code), f"{type(exc).__name__}: {exc}")
+                    self.calibration = await phases.calibrate(run)
+                await self._checkpoint()
+                await self._trigger(Trigger.CALIBRATED, "calibration done")
+            await phases.optimize(run)
+            await self._checkpoint()
+            await self._trigger(Trigger.CONVERGED, "optimisation converged")
+            await phases.science(run)
+        elif kind == "calibrate":
+            self.calibration = await phases.calibrate(run)
+        else:   # calibrate_matrix: the star must sit on a calibrated centre first
+            if run.calibration is None:
+                self.calibration = await phases.calibrate(run, measure_geometry=True)
+            await phases.optimize(run)
+            self.matrix = await phases.measure_matrix(run)
+            self.matrix_fit = run.matrix_fit
 
-    async def _after_restart_check(self) -> None:
-        """Before the work (new or resumed): a telescope that restarted since it was last heard
-        from says so once; note it and go on from where it is now.  Nothing of this run was
-        built on the lost state, and the restart is not left to fault the first nod."""
+    async def _open_ledger(self, run: phases.Run, *, resumed: bool) -> None:
+        """Where the telescope is before the work (new or resumed); a telescope that
+        restarted since it was last heard from says so once: noted, and the work goes on
+        from where it is now (nothing of this run was built on the lost state)."""
+        restarted = False
         try:
-            await self.telescope.position()
+            here = await self.telescope.position()
         except InstrumentRestarted as exc:
-            self._log.warning("telescope_restarted", position_px=list(exc.position_px),
-                              error=str(exc))
+            restarted = True
+            here = exc.position_px or (0.0, 0.0)
+            self._log.warning("telescope_restarted", position_px=list(here), error=str(exc))
             await self._emit_quietly(events.Event(events.OFFSET, {
                 "why": "telescope restarted; accumulated offsets reset",
-                "position_px": list(exc.position_px)}))
-
-    async def _abort_camera(self) -> None:
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.camera.abort(), ABORT_CAMERA_TIMEOUT_S)
-
-    async def _to_fault(self, code: str, reason: str) -> None:
-        """Corrections have stopped (the task ends here); the operator is told."""
-        if self.state is State.ABORTING:   # what failed was the work being aborted
-            await self._end("aborted", reason)
+                "position_px": list(here)}))
+        ledger = self.telescope.ledger
+        if resumed and ledger is not None and ledger.sequence_id == run.sequence_id:
+            if restarted:
+                ledger.note_restart()
+                ledger.boot_id = self.telescope.boot_id
+            ledger.position_px = here
             return
+        self.telescope.ledger = MoveLedger(run.sequence_id, start_px=here,
+                                           boot_id=self.telescope.boot_id)
+
+    def _note_converged(self, data: Mapping[str, Any]) -> None:
+        """A frame whose valid estimate is inside the convergence threshold: the telescope's
+        position now is where the star sat on the vortex (`qacits return` goes back there)."""
+        run, ledger = self._run, self.telescope.ledger
+        est = data.get("estimate")
+        if (run is None or ledger is None or ledger.position_px is None
+                or data.get("phase") not in ("optimizing", "science")
+                or not isinstance(est, Mapping) or not est.get("valid")):
+            return
+        tt = est.get("tt_lod") or (math.nan, math.nan)
+        if math.hypot(float(tt[0]), float(tt[1])) < run.params.optimization.threshold_lod:
+            ledger.mark_converged(ledger.position_px)
+
+    # ------------------------------------------------------------------ the wind-down
+    async def _wind_down(self, run: phases.Run, ending: Ending) -> None:
+        """However the sequence ended: the gate closed, the star brought back, then the state."""
+        outcome, reason, fault = ending
+        self._ending = ending
+        try:
+            if fault is not None:
+                await self._declare_fault(*fault)
+            await self._bring_back(outcome)
+            if fault is not None and self.state is not State.ABORTING:
+                if self._can(Trigger.FAULT):
+                    await self._trigger(Trigger.FAULT, fault[1])
+            else:
+                await self._end(outcome, reason)
+        finally:
+            self._ending = None
+
+    async def _declare_fault(self, code: str, reason: str) -> None:
+        """Corrections have stopped (the task ends now); the operator is told."""
         self._log.error("fault", code=code, reason=reason)
         self._fault = {"code": code, "reason": reason, "state": self.state.value}
-        with contextlib.suppress(IllegalTransition):
-            await self._trigger(Trigger.FAULT, reason)
         await self._emit_quietly(events.Event(events.FAULT, {
             "sequence_id": self._run.sequence_id if self._run else None, **self._fault}))
+
+    async def _bring_back(self, outcome: str) -> None:
+        """The star back to where it was before the nods of an excursion left open."""
+        ledger = self.telescope.ledger
+        if ledger is None or ledger.excursion is None:
+            return
+        exc = ledger.excursion
+        what = f"undo the {exc.opened_by} ({outcome})"
+        result: dict[str, Any] = {"anchor_px": list(exc.anchor_px), "opened_by": exc.opened_by,
+                                  "why": what}
+        if self._leave:
+            result.update(outcome="left", reason="abort --leave: the star stays where it is")
+        elif ledger.restarted or (exc.boot_id is not None
+                                  and self.telescope.boot_id not in (None, exc.boot_id)):
+            result.update(outcome="not_returned",
+                          reason="the telescope restarted: the nods were lost with it")
+        elif self.health.state("telescope") == "down":
+            tel = self.health.instrument_dict("telescope")
+            result.update(outcome="not_returned", reason=(
+                f"the telescope does not answer ({tel.get('error') or 'no answer'}): "
+                "`qacits return` once it does"))
+        else:
+            result.update(await self._send_return(exc.anchor_px, what))
+            if result["outcome"] == "done":
+                ledger.excursion = None   # back where it began (a return of 0 px included)
+        ledger.returned = result
+        log = self._log.warning if result["outcome"] == "done" else self._log.error
+        log("star_returned" if result["outcome"] == "done" else "star_not_returned", **result)
+        await self._emit_quietly(events.Event(events.OFFSET, {
+            "sequence_id": ledger.sequence_id, "kind": RETURN, "return": result,
+            "why": what, "offset_px": result.get("offset_px"),
+            "position_px": result.get("position_px")}))
+
+    async def _send_return(self, anchor: tuple[float, float], why: str) -> dict[str, Any]:
+        """One move from wherever the telescope is now to `anchor` (bounded in time)."""
+        bound_s = self.settings.daemon.shutdown_s
+        try:
+            here = await asyncio.wait_for(self.telescope.position(), bound_s)
+            dx, dy = anchor[0] - here[0], anchor[1] - here[1]
+            limit = self.settings.safety.max_nod_px
+            if max(abs(dx), abs(dy)) > limit:
+                return {"outcome": "not_returned", "offset_px": [dx, dy], "reason": (
+                    f"the return ({dx:+.1f}, {dy:+.1f}) px is beyond safety.max_nod_px "
+                    f"{limit:g}")}
+            if math.hypot(dx, dy) < RETURN_TINY_PX:
+                return {"outcome": "done", "offset_px": [0.0, 0.0], "position_px": list(here)}
+            moved = await asyncio.wait_for(
+                self.telescope.move(dx, dy, kind=RETURN, why=why), bound_s)
+        except (InstrumentError, TimeoutError) as exc:
+            return {"outcome": "failed", "reason": f"{type(exc).__name__}: {exc}"}
+        return {"outcome": "done", "offset_px": [dx, dy], "position_px": list(moved.position_px)}
+
+    def _start_camera_abort(self) -> None:
+        if self._camera_abort is None or self._camera_abort.done():
+            self._camera_abort = asyncio.create_task(self._abort_camera(),
+                                                     name="qacitsd-camera-abort")
+
+    async def _abort_camera(self) -> None:
+        """The camera abort, bounded; its answer (however late) is only logged."""
+        t0 = time.monotonic()
+        try:
+            await asyncio.wait_for(self.raw_camera.abort(), ABORT_CAMERA_TIMEOUT_S)
+        except Exception as exc:
+            self._log.error("camera_abort_failed", error=f"{type(exc).__name__}: {exc}",
+                            after_s=round(time.monotonic() - t0, 3))
+        else:
+            self._log.info("camera_abort_answered", after_s=round(time.monotonic() - t0, 3),
+                           sequence_running=self._running())
 
     async def _end(self, outcome: str, reason: str) -> None:
         run = self._run
         if outcome == "aborted" and self._fault is not None:
             outcome = "fault"
-        with contextlib.suppress(IllegalTransition):
-            await self._trigger(Trigger.FINISHED, reason or outcome)
-        if run is not None:
+        end: dict[str, Any] | None = None
+        if run is not None:   # built before the state changes: a new start may follow at once
+            ledger = self.telescope.ledger
             end = {"event": "end", "sequence_id": run.sequence_id, "kind": self._kind,
-                   "outcome": outcome, "reason": reason, "final_state": self.state.value,
+                   "outcome": outcome, "reason": reason, "abort": self._abort,
+                   "moves": ledger.as_dict() if ledger is not None else None,
                    "stats": {"frames": run.frame_number, "science_frames": run.science_done,
-                             "fault": self._fault}}
+                             "fault": self._fault,
+                             "psf_refresh_sky_s": run.psf_refresh_sky_s}}
+        if self._can(Trigger.FINISHED):
+            await self._trigger(Trigger.FINISHED, reason or outcome)
+        if end is not None:
+            end["final_state"] = State.IDLE.value
             self._last_outcome = end
             await self._emit_quietly(events.Event(events.SEQUENCE, end))
 
     # ------------------------------------------------------------------ instruments, status
-    async def check_instruments(self, timeout_s: float = 5.0) -> dict[str, dict[str, Any]]:
-        """Ping both instruments; record what answered (a missing one is reported, not fatal)."""
-        names = {"camera": self.camera, "telescope": self.telescope}
+    async def check_instruments(self) -> dict[str, dict[str, Any]]:
+        """Ping both instruments now (a missing one is reported, not fatal)."""
+        return await self.health.check()
 
-        async def one(name: str, inst: Camera | Telescope) -> dict[str, Any]:
-            try:
-                answer = await ping_all({name: inst}, timeout_s)
-            except Exception as exc:
-                return {"ok": False, "error": str(exc)}
-            return {"ok": True, **answer[name]}
+    async def _health_changed(self, name: str, info: dict[str, Any]) -> None:
+        await self._emit_quietly(events.Event(events.HEALTH, {
+            "sequence_id": self._run.sequence_id if self._run and self._running() else None,
+            **info}))
+        if (name == "telescope" and info.get("restarted") and self._running()
+                and self._ending is None):
+            # its accumulated offsets are gone: nothing the sequence built on them holds
+            self._fail_work("instrument_restarted", (
+                f"the telescope ({info.get('endpoint')}) restarted during the sequence "
+                f"(boot id now {info.get('boot_id')}): the offsets it held are lost"))
 
-        # both at once: two instruments down cost one timeout before READY, not two
-        results = await asyncio.gather(*(one(n, i) for n, i in names.items()))
-        self.instruments.update(zip(names, results, strict=True))
-        return self.instruments
+    def _fail_work(self, code: str, reason: str) -> None:
+        """A fault found outside the work (the health pings): the work is cancelled now."""
+        self._ending = ("fault", reason, (code, reason))
+        self._start_camera_abort()
+        self._cancel_work()
+
+    async def _health_round(self) -> None:
+        """After every round of pings: a sequence whose instrument is lost faults now."""
+        if not self._running() or self._ending is not None:
+            return
+        lost = self.health.lost()
+        if lost:
+            self._fail_work("instrument_lost", "; ".join(why for _, why in lost))
 
     def status(self) -> dict[str, Any]:
         """Everything an observer or a late telemetry subscriber needs, at once."""
@@ -356,6 +642,7 @@ class Engine:
             frame = {"number": run.frame_number, "in_phase": run.phase_index,
                      "of": run.phase_total}
         s = self.params.science if run is None else run.params.science
+        ledger = self.telescope.ledger
         return {
             "state": self.state.value,
             "sequence_id": run.sequence_id if run else None,
@@ -372,7 +659,9 @@ class Engine:
             "fault": self._fault,
             "last_outcome": self._last_outcome,
             "data_dir": self.data_dir_source(),
-            "instruments": self.instruments,
+            "instruments": self.health.as_dict(),
+            "moves": ledger.as_dict() if ledger is not None else None,
+            "transparency": run.transparency if run else None,
             "controller": {"name": (run.params if run else self.params).controller,
                            "gain_p": s.gain_p, "gain_i": s.gain_i,
                            "deadband_lod": s.deadband_lod},
@@ -381,15 +670,35 @@ class Engine:
         }
 
     async def close(self) -> None:
-        """Abort any running sequence (SIGTERM): the exposure in flight, then the task."""
+        """SIGTERM: abort any running sequence (the exposure in flight, the task), let it wind
+        down (the frame being written is finished, the star brought back) within
+        daemon.shutdown_s.  A sequence left in fault is ended (its summary written)."""
+        reason = "daemon shutting down (SIGTERM)"
         task = self._task
         if task is not None and not task.done():
-            if self.state not in (State.ABORTING,):
-                with contextlib.suppress(IllegalTransition):
-                    await self._trigger(Trigger.ABORT, "daemon shutting down")
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+            if self._ending is None:
+                self._abort = {"operator": "qacitsd", "host": socket.gethostname(),
+                               "reason": reason, "leave": False,
+                               "requested_utc": datetime.now(UTC).isoformat()}
+                if self.state is not State.ABORTING and self._can(Trigger.ABORT):
+                    await self._trigger(Trigger.ABORT, reason,
+                                        extra={"operator": "qacitsd", "host": self._abort["host"]})
+                self._ending = ("aborted", reason, None)
+                self._start_camera_abort()
+                self._cancel_work()
+            bound_s = self.settings.daemon.shutdown_s
+            done, _ = await asyncio.wait([task], timeout=bound_s)
+            if not done:
+                self._log.error("shutdown_wind_down_timed_out", bound_s=bound_s,
+                                state=self.state.value)
+                task.cancel()
+                await asyncio.wait([task], timeout=1.0)
+        elif self.state is State.FAULT:
+            await self.abort(reason, operator="qacitsd", host=socket.gethostname())
+        aborting = self._camera_abort
+        if aborting is not None and not aborting.done():
+            # it was sent at once; its answer is only logged, so a dead camera costs little
+            await asyncio.wait([aborting], timeout=SHUTDOWN_CAMERA_WAIT_S)
 
 
 def _instrument_code(exc: InstrumentError) -> str:

@@ -63,9 +63,10 @@ class GetArgs(_Args):
 
 
 class AbortArgs(_Args):
-    """abort: why (logged)."""
+    """abort: why (logged, published, in summary.json); `leave`: the star stays where it is."""
 
     reason: StrictStr = Field("", max_length=events.MAX_REASON_CHARS)
+    leave: StrictBool = False
 
 
 class UnlockArgs(_Args):
@@ -205,12 +206,21 @@ class DaemonServer:
             return await _engine_call(e.stop())
 
         async def abort(req: ServerRequest) -> dict[str, Any]:
-            reason = _parse(AbortArgs, req).reason
-            # always accepted, whoever holds control: it only ever stops things
-            self._log.warning("abort_requested", request_id=req.id, client=identity(req.token),
+            a = _parse(AbortArgs, req)
+            who = identity(req.token)
+            # always accepted, whoever holds control: it only ever stops things (answered at
+            # once: the engine waits for neither the camera nor the telescope)
+            self._log.warning("abort_requested", request_id=req.id, client=who,
                               holder=identity(self.lock.holder(time.monotonic())),
-                              reason=reason)
-            return await _engine_call(e.abort(reason or f"aborted by {identity(req.token)}"))
+                              reason=a.reason, leave=a.leave)
+            operator, _, host = who.partition("@")
+            return await _engine_call(e.abort(a.reason or f"aborted by {who}",
+                                              operator=operator, host=host, leave=a.leave))
+
+        async def return_(req: ServerRequest) -> dict[str, Any]:
+            _parse(NoArgs, req)
+            self._control(req)
+            return await _engine_call(e.return_star())
 
         async def offset(req: ServerRequest) -> dict[str, Any]:
             a = _parse(OffsetArgs, req)
@@ -242,6 +252,7 @@ class DaemonServer:
             "stop": Command(stop),
             "abort": Command(abort),
             "offset": Command(offset),
+            "return": Command(return_),
             "unlock": Command(unlock),
         }
 
@@ -324,5 +335,6 @@ class DaemonServer:
     async def _heartbeat(self) -> None:
         while True:
             self.publish(events.HEARTBEAT, {"state": self.engine.state.value,
-                                            "t_wall_s": time.time(), "pid": self.pid})
+                                            "t_wall_s": time.time(), "pid": self.pid,
+                                            "instruments": self.engine.health.brief()})
             await asyncio.sleep(self.heartbeat_s)
