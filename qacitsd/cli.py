@@ -552,7 +552,7 @@ def _duration(seconds: Any) -> str | None:
 
 _STATUS_KEYS = ("state", "sequence_id", "kind", "phase", "frame", "last_estimate",
                 "last_correction", "calibration", "fault", "data_dir", "instruments",
-                "uptime_s", "controller", "lock")
+                "uptime_s", "controller", "lock", "moves", "transparency")
 
 
 def status_lines(status: Mapping[str, Any], plate: Plate | None = None) -> list[str]:
@@ -598,8 +598,13 @@ def status_lines(status: Mapping[str, Any], plate: Plate | None = None) -> list[
     if status.get("data_dir"):
         rows.append(("data", _text(status["data_dir"], 200)))
     if isinstance(status.get("instruments"), dict):
-        rows.append(("instruments", "  ".join(f"{k}: {_instrument_text(v)}"
-                                             for k, v in status["instruments"].items()) or "-"))
+        rows.append(("instruments", _instruments_text(status["instruments"])))
+    if isinstance(status.get("moves"), dict):
+        rows.append(("moves", _moves_text(status["moves"])))
+    tr = _dict(status.get("transparency"))
+    if _num(tr.get("ratio")) is not None:
+        rows.append(("transparency", f"region flux {tr['ratio']:.2f} × its first frames' "
+                                     "(against F_psf; far from 1: F_psf is out of date)"))
     if isinstance(status.get("lock"), dict):
         rows.append(("control", _lock_text(status["lock"])))
     uptime = _duration(status.get("uptime_s"))
@@ -615,14 +620,75 @@ def status_lines(status: Mapping[str, Any], plate: Plate | None = None) -> list[
 
 
 def _instrument_text(value: Any) -> str:
-    """An instrument's health: `ok`, or what failed."""
-    if value is True or (isinstance(value, dict) and value.get("ok") is True):
-        return "ok"
-    if isinstance(value, dict) and value.get("ok") is False:
+    """An instrument's health: `ok` and how old its last answer is, or how long it has been
+    down and why; the exposure in flight, overdue or not."""
+    if value is True or value is False:
+        return "ok" if value else "FAILED"
+    if not isinstance(value, dict):
+        return _text(value, 80)
+    state = value.get("state")
+    if state is None:   # a bare {ok, error}
+        if value.get("ok") is True:
+            return "ok"
         return "FAILED" + (f" ({_text(value['error'], 100)})" if value.get("error") else "")
-    if value is False:
-        return "FAILED"
-    return _text(value, 80)
+    age = _num(value.get("last_answer_age_s", value.get("age_s")))
+    if state == "ok":
+        text = "ok" + (f" (answered {age:.1f} s ago)" if age is not None else "")
+    elif state == "down":
+        down = _num(value.get("down_for_s"))
+        text = "DOWN" + (f" for {down:.0f} s" if down is not None else "")
+        if value.get("error"):
+            text += f" ({_text(value['error'], 100)})"
+        elif age is not None:
+            text += f" (last answer {age:.0f} s ago)"
+    else:
+        text = _text(state, 20)
+    if _num(value.get("restarts")):
+        text += f", restarted ×{int(value['restarts'])}"
+    exposure = _dict(value.get("exposure"))
+    overdue = _num(exposure.get("overdue_s", value.get("exposure_overdue_s")))
+    if overdue is not None:
+        text += f", exposure OVERDUE by {overdue:.0f} s"
+    elif _num(exposure.get("elapsed_s")) is not None:
+        expected = _num(exposure.get("expected_s"))
+        text += f", exposing {exposure['elapsed_s']:.1f} s" + (
+            f" of {expected:.0f} s" if expected is not None else "")
+    return text
+
+
+def _instruments_text(value: Any) -> str:
+    """Every instrument's health on one line."""
+    return "  ".join(f"{k}: {_instrument_text(v)}" for k, v in _dict(value).items()) or "-"
+
+
+def _moves_text(moves: Mapping[str, Any]) -> str:
+    """What the sequence did with the telescope: the net offset by kind, and whether the star
+    is away from the vortex (and what brought it back, or did not)."""
+    parts = []
+    net = _pair(moves.get("net_px"))
+    if net is not None:
+        parts.append(f"net {_fmt_pair(net, '+.2f')} px since the start")
+    kinds = []
+    for kind, k in _dict(moves.get("by_kind")).items():
+        p, n = _pair(_dict(k).get("net_px")), _num(_dict(k).get("n"))
+        if p is not None:
+            kinds.append(f"{kind}{f' ×{int(n)}' if n and n > 1 else ''} {_fmt_pair(p, '+.1f')}")
+    if kinds:
+        parts.append("(" + ", ".join(kinds[:8]) + ")")
+    away = _dict(moves.get("away"))
+    if away:
+        off = _pair(away.get("away_px"))
+        parts.append(f"STAR AWAY since the {_text(away.get('opened_by', '?'), 30)}"
+                     + (f" by {_fmt_pair(off, '+.1f')} px" if off is not None else "")
+                     + ": `qacits return` brings it back")
+    returned = _dict(moves.get("returned"))
+    if returned:
+        outcome = _text(returned.get("outcome", "?"), 20)
+        parts.append(f"return: {outcome}" + (f" ({_text(returned['reason'], 120)})"
+                                              if returned.get("reason") else ""))
+    if moves.get("restarted"):
+        parts.append("the telescope restarted: these moves were lost with it")
+    return "  ".join(parts) or "-"
 
 
 def _lock_text(lock: Mapping[str, Any]) -> str:
@@ -660,6 +726,12 @@ def status_terse(status: Mapping[str, Any], plate: Plate | None = None) -> str:
     fault = status.get("fault")
     if isinstance(fault, dict):
         parts.append(f"fault={_text(fault.get('code') or fault.get('reason', '?'), 60)}")
+    down = [k for k, v in _dict(status.get("instruments")).items()
+            if isinstance(v, dict) and v.get("state") == "down"]
+    if down:
+        parts.append(f"DOWN={','.join(_text(k, 20) for k in down)}")
+    if _dict(status.get("moves")).get("away"):
+        parts.append("star=AWAY")
     return " ".join(parts)
 
 
@@ -686,6 +758,9 @@ def event_line(topic: str, data: Mapping[str, Any], plate: Plate | None = None) 
     if topic == "fault":
         code = f"[{_text(data['code'], 40)}] " if data.get("code") else ""
         return f"FAULT {code}{_text(data.get('reason', '?'), 200)}"
+    if topic == "health":
+        return (f"health     {_text(data.get('instrument', '?'), 20)} "
+                f"{_text(data.get('previous', '?'), 10)} -> {_instrument_text(dict(data))}")
     if topic == "sequence":
         extra = {k: v for k, v in data.items() if k not in ("event", "sequence_id", "kind")}
         return (f"sequence {_text(data.get('sequence_id', '?'), 40)} "
@@ -772,6 +847,7 @@ class WatchView:
         self.correction: dict[str, Any] | None = None
         self.fault: dict[str, Any] | None = None
         self.last_offset: dict[str, Any] | None = None
+        self.instruments: dict[str, Any] = {}
         self.sequence_ended = False
         self.heartbeat_at: float | None = None   # monotonic time of the last heartbeat
         self.events = 0
@@ -792,6 +868,7 @@ class WatchView:
         if isinstance(status.get("last_correction"), dict):
             self.correction = status["last_correction"]
         self.fault = status["fault"] if isinstance(status.get("fault"), dict) else self.fault
+        self.instruments = dict(_dict(status.get("instruments"))) or self.instruments
 
     def apply(self, topic: str, data: Mapping[str, Any]) -> None:
         """Take one telemetry event."""
@@ -802,6 +879,9 @@ class WatchView:
             self.fault = {"reason": data.get("reason") or data.get("trigger") or "?"}
         if topic == "heartbeat":
             self.heartbeat_at = time.monotonic()
+            self.instruments = dict(_dict(data.get("instruments"))) or self.instruments
+        elif topic == "health" and isinstance(data.get("instrument"), str):
+            self.instruments[data["instrument"]] = dict(data)
         elif topic in ("frame", "estimate", "correction"):
             for name in ("sequence_id", "kind", "phase"):
                 if data.get(name) is not None:
@@ -876,6 +956,11 @@ class WatchView:
                      if self.correction is not None else "-")
         if self.last_offset is not None:
             grid.add_row("offset", _text(self.last_offset, 160))
+        if self.instruments:
+            down = any(isinstance(v, dict) and v.get("state") == "down"
+                       for v in self.instruments.values())
+            grid.add_row("instruments", Text(_instruments_text(self.instruments),
+                                             style="bold red" if down else ""))
         if self.fault is not None:
             code = f"[{_text(self.fault['code'], 40)}] " if self.fault.get("code") else ""
             grid.add_row("fault", Text(code + _text(self.fault.get("reason", "?"), 200),
@@ -1178,6 +1263,9 @@ def _params(args: argparse.Namespace) -> dict[str, Any]:
 
 def _abort_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("reason", nargs="*", help="why (logged and published); default: who aborted")
+    p.add_argument("--leave", action="store_true",
+                   help="leave the star where it is (by default the nods that took it away "
+                        "from the vortex are undone)")
 
 
 def _abort_wire(args: argparse.Namespace) -> dict[str, Any]:
@@ -1190,7 +1278,28 @@ def _abort_wire(args: argparse.Namespace) -> dict[str, Any]:
         _check_text(reason)
     except _RefusedValueError as exc:
         raise UsageError(f"reason: {exc}") from None
-    return {"reason": reason}
+    return {"reason": reason, "leave": True} if args.leave else {"reason": reason}
+
+
+def _abort_lines(r: Mapping[str, Any]) -> list[str]:
+    lines = _state_only(r)
+    away = _dict(r.get("away"))
+    if r.get("star") == "left where it is":
+        lines.append("the star is left where it is (--leave)")
+    elif away:
+        lines.append(f"the star returns to {_text(away.get('anchor_px'), 40)} px, where it was "
+                     f"before the {_text(away.get('opened_by', '?'), 30)}")
+    return lines
+
+
+def _return_lines(r: Mapping[str, Any]) -> list[str]:
+    off, pos = _pair(r.get("offset_px")), _pair(r.get("position_px"))
+    head = f"returned to {_text(r.get('target', '?'), 80)}"
+    if off is not None:
+        head += f": offset {_fmt_pair(off, '+.2f')} px"
+    if pos is not None:
+        head += f", telescope at {_fmt_pair(pos, '+.2f')} px"
+    return [head]
 
 
 def _show_args(p: argparse.ArgumentParser) -> None:
@@ -1266,8 +1375,11 @@ _COMMANDS = [
                   "Resume a paused sequence; from fault, optimisation runs again first.",
                   _no_arguments, _nothing, _plain(_state_only), _state_terse),
     DaemonCommand("abort", "abort", "abort at once (the exposure in flight is cancelled)",
-                  "Abort the sequence at once; always accepted, and logged with REASON.",
-                  _abort_args, _abort_wire, _plain(_state_only), _state_terse),
+                  "Abort the sequence at once; always accepted, answered at once, and logged "
+                  "with REASON, who and where from (in summary.json too). No telescope move is "
+                  "sent from then on but one: the nods that took the star away from the "
+                  "vortex are undone, unless --leave.",
+                  _abort_args, _abort_wire, _plain(_abort_lines), _state_terse),
     DaemonCommand("status", "status", "the daemon's state, frame, estimate, fault",
                   "Show the daemon's snapshot: state, sequence, frame k of N, the last "
                   "estimate (mas and λ/D_L) and correction, calibration, fault.",
@@ -1293,6 +1405,12 @@ _COMMANDS = [
                   "Offset the telescope by DX DY detector pixels (relative; moves the star "
                   "image by about that much on the detector).",
                   _offset_args, _offset_wire, _plain(_offset_lines), _plain(_offset_terse)),
+    DaemonCommand("return", "return", "take the star back to the last converged position",
+                  "Take the star back to the last sequence's converged position (or, if it "
+                  "never converged, to where it was before that sequence's first move): "
+                  "beyond the manual offset's limit, within safety.max_nod_px. Refused after "
+                  "a telescope restart, and while a sequence runs or is paused.",
+                  _no_arguments, _nothing, _plain(_return_lines), _plain(_offset_terse)),
     DaemonCommand("unlock", "unlock", "release the control lock (--force: another's)",
                   "Release the single-controller lock held by this observer's token; with "
                   "--force, take it from whoever holds it (logged with who did it).",
