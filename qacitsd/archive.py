@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import datetime as dt
 import errno
 import io
@@ -330,9 +329,14 @@ def _write_new(folder: Path, names: Iterable[str], write: Callable[[IO[bytes]], 
 
 
 def _discard(path: Path) -> None:
-    """Remove a temp file if it is there (a failure to remove it is left to recover())."""
-    with contextlib.suppress(OSError):
+    """Remove a temp file if it is there (one that cannot be removed is left to recover())."""
+    try:
         os.unlink(path)
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        _log.error("archive_temp_not_removed", path=str(path), error=str(exc),
+                   then="recover() removes it at the next start")
 
 
 def _numbered(name: str, start: int = 2) -> Iterator[str]:
@@ -597,6 +601,10 @@ class Archive:
             "params": start.get("params", {}),
             "outcome": end.get("outcome", "unknown"),
             "reason": end.get("reason", ""),
+            # who aborted, from where and why (None when the sequence was not aborted)
+            "aborted_by": end.get("abort"),
+            # the telescope moves of the sequence: net by kind, and the star's return
+            "moves": end.get("moves"),
             "final_state": end.get("final_state"),
             "stats": end.get("stats", {}),
             "start": dict(start),
@@ -969,16 +977,22 @@ class Archive:
                 os.fsync(fd)
         except OSError as exc:
             if size >= 0:
-                with contextlib.suppress(OSError):
+                try:
                     os.ftruncate(fd, size)
+                except OSError as cut:   # the torn row stays until recover() cuts it
+                    _log.error("archive_row_not_cut", path=str(path), error=str(cut),
+                               then="recover() cuts the torn row at the next start")
             raise ArchiveError(path, exc) from exc
         seq.telemetry_rows += 1
         return written
 
     def _close_telemetry(self, seq: _Sequence) -> None:
         if seq.telemetry_fd is not None:
-            with contextlib.suppress(OSError):
+            try:
                 os.close(seq.telemetry_fd)
+            except OSError as exc:   # every row was written (and flushed) already
+                _log.error("archive_telemetry_close_failed", sequence_id=seq.sequence_id,
+                           error=str(exc))
             seq.telemetry_fd = None
 
     def _close_sync(self) -> None:
