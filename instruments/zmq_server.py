@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import contextvars
 import math
 import types
@@ -339,9 +338,12 @@ class RequestServer:
             self.log.warning("send_failed", error=str(exc))
         except Exception as exc:  # a bug (or input we did not foresee) must not go unanswered
             self.log.exception("dispatch_failed")
-            with contextlib.suppress(Exception):
+            try:
                 self._error(envelope, None, INTERNAL,
                             f"the server could not handle this message ({type(exc).__name__})")
+            except Exception as reply_exc:   # the client then times out: say why here
+                self.log.error("dispatch_error_reply_failed",
+                               error=f"{type(reply_exc).__name__}: {reply_exc}")
 
     def _conflict(self, envelope: list[bytes], req: RequestHeader, digest: bytes,
                   known: tuple[str, bytes]) -> bool:
@@ -386,8 +388,11 @@ class RequestServer:
                              token=req.token)
         eta = None
         if command.eta_s is not None:
-            with contextlib.suppress(Exception):
+            try:
                 eta = _finite_eta(command.eta_s(sreq))
+            except Exception as exc:   # a guess only: the ack goes without one
+                self.log.error("eta_failed", request_id=req.id, command=req.command,
+                               error=f"{type(exc).__name__}: {exc}")
         entry = _Entry(command=req.command, digest=digest, waiters=[envelope])
         if not command.immediate:
             self._memory[req.id] = entry
