@@ -128,6 +128,13 @@ class InjectArgs(_Args):
     saturated_frames: FrameCount | None = None      # a saturated core on the vortex
     lyot_step: PairPx | None = None                 # the wheel moves now (fraction of D)
     star_lost_lod: FiniteFloat | None = Field(None, ge=-20.0, le=20.0)   # a jump along +x, +y
+    # a slow camera: the next abort_delays aborts (default 1) act and answer this late
+    abort_delay_s: FiniteFloat | None = Field(None, ge=0.0, le=3600.0)
+    abort_delays: FrameCount | None = None
+    # a slow telescope: the next offset_delays offsets (default 1) move at once, then take
+    # this long (wall time) to settle and answer: mid-move meanwhile
+    offset_delay_s: FiniteFloat | None = Field(None, ge=0.0, le=3600.0)
+    offset_delays: FrameCount | None = None
 
 
 class WaitArgs(_Args):
@@ -209,6 +216,8 @@ class Observatory:
         self.stall_render_s = 0.0
         self.frame_faults: Counter[str] = Counter()   # kind → next N frames it spoils
         self.reject_offsets = 0
+        self.abort_delay = (0.0, 0)       # (seconds, how many aborts it still applies to)
+        self.offset_delay = (0.0, 0)      # (seconds, how many offsets it still applies to)
         self.render_wall_s = 2.0          # running guess of a render's wall time (for acks)
         self._render_lock = threading.Lock()
         self._exposing: set[str] = set()
@@ -384,6 +393,10 @@ class Observatory:
     async def abort(self, req: ServerRequest) -> dict[str, Any]:
         """Cancel one exposure (by request id) or all in flight; their expose replies `aborted`."""
         a = _parse(AbortArgs, req)
+        delay = self._take_delay("abort_delay")
+        if delay > 0:   # fault injection: a camera slow to act on an abort
+            log.warning("abort_delayed_by_fault_injection", request_id=req.id, delay_s=delay)
+            await asyncio.sleep(delay)
         targets = ([a.request_id] if a.request_id
                    else self.servers["camera"].in_progress("expose"))
         aborted = self._cancel_exposures(targets)
@@ -427,9 +440,21 @@ class Observatory:
         settle_s = float(self.world.offset(t, a.dx_px, a.dy_px))
         log.info("offset", request_id=req.id, t_s=t, dx_px=a.dx_px, dy_px=a.dy_px,
                  settle_s=settle_s)
+        delay = self._take_delay("offset_delay")
+        if delay > 0:   # fault injection: moved at once, settling (in wall time) meanwhile
+            log.warning("offset_delayed_by_fault_injection", request_id=req.id, delay_s=delay)
+            await asyncio.sleep(delay)
         await self.clock.advance(settle_s)
         return {"dx_px": a.dx_px, "dy_px": a.dy_px, "settle_s": settle_s, **self._position(),
                 **self._now()}
+
+    def _take_delay(self, name: str) -> float:
+        """An armed delay (`abort_delay` or `offset_delay`) for this call, counted down."""
+        delay_s, left = getattr(self, name)
+        if left <= 0:
+            return 0.0
+        setattr(self, name, (delay_s, left - 1))
+        return float(delay_s)
 
     # ---------------------------------------------------------------- control (sim only)
     def control_handlers(self) -> dict[str, Command]:
@@ -522,6 +547,11 @@ class Observatory:
                 self.frame_faults[kind] = n
         if a.reject_offsets is not None:
             self.reject_offsets = a.reject_offsets
+        if a.abort_delay_s is not None:
+            self.abort_delay = (a.abort_delay_s, 1 if a.abort_delays is None else a.abort_delays)
+        if a.offset_delay_s is not None:
+            self.offset_delay = (a.offset_delay_s,
+                                 1 if a.offset_delays is None else a.offset_delays)
         now = self.clock.now_s()
         if a.lyot_step is not None:
             self.world.apply_scenario_change(now, {"lyot_step": list(a.lyot_step)})
