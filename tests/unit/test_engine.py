@@ -192,21 +192,31 @@ async def test_abort_cancels_the_exposure_in_flight(rig) -> None:
     await rec.wait_for(lambda: engine.state is State.OPTIMIZING)
     sky.camera.set_delay("expose", 30.0)      # the next exposure hangs until aborted
     await rec.wait_for(lambda: sky.camera._exposing is not None, 10.0)
-    reply = await engine.abort("cloud")
-    assert reply["state"] == "idle"
+    reply = await engine.abort("cloud", operator="alice", host="keck-ops")
+    assert reply["state"] == "aborting"       # answered at once: the wind-down follows
+    await _finished(engine)
+    assert engine.state is State.IDLE
     assert sky.camera.n_aborted == 1 and sky.camera.calls_of("abort")
     assert _states(rec)[-2:] == ["aborting", "idle"]
-    assert rec.of(events.SEQUENCE)[-1]["outcome"] == "aborted"
+    end = rec.of(events.SEQUENCE)[-1]
+    assert end["outcome"] == "aborted" and end["reason"] == "cloud"
+    assert end["abort"]["operator"] == "alice" and end["abort"]["host"] == "keck-ops"
+    aborting = next(s for s in rec.of(events.STATE) if s["state"] == "aborting")
+    assert aborting["operator"] == "alice" and aborting["reason"] == "cloud"
+    assert engine.status()["last_outcome"]["abort"]["reason"] == "cloud"
 
 
 async def test_abort_while_paused_and_in_calibration(rig) -> None:
-    engine, _, rec = rig
+    engine, sky, rec = rig
     await engine.start()
     await engine.pause()
     await rec.wait_for(lambda: engine.state is State.PAUSED)
     assert engine.status()["phase"] == "calibrating"
     await engine.abort()
+    await _finished(engine)
     assert engine.state is State.IDLE
+    # paused after the sky nod: the nod was undone
+    assert sky.telescope.position_px == pytest.approx((0.0, 0.0), abs=1e-9)
 
 
 # ------------------------------------------------------------------------------ bad frames, faults

@@ -33,6 +33,7 @@ class ToySky:
     dome_closed: bool = False
     nan_frames: int = 0                 # the next N coronagraphic frames of nan_itime_s
     nan_itime_s: float = 0.5
+    transparency: float = 1.0           # the sky's: 0.5 is a cirrus that halves the star
     seed: int = 1
     camera: MockCamera = field(default_factory=MockCamera)
     telescope: MockTelescope = field(default_factory=MockTelescope)
@@ -89,11 +90,11 @@ class ToySky:
         tt = self.tt_lod()
         if not self.dome_closed:
             if math.hypot(*tt) < 3.0:
-                rate = rate + self._coronagraphic(xx, yy, tt)
+                rate = rate + self.transparency * self._coronagraphic(xx, yy, tt)
             else:
                 sigma = self.lod_px / 2.3548
                 core = np.exp(-0.5 * ((xx - sx) ** 2 + (yy - sy) ** 2) / sigma**2)
-                rate = rate + STAR_DN_PER_S * core / (2 * math.pi * sigma**2)
+                rate = rate + self.transparency * STAR_DN_PER_S * core / (2 * math.pi * sigma**2)
         img = rate * exptime
         img = img + self._rng.normal(0.0, 1.0, img.shape) * np.sqrt(img / 4.0)
         if self.nan_frames > 0 and s.itime_s == self.nan_itime_s and math.hypot(*tt) < 3.0:
