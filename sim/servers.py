@@ -48,6 +48,9 @@ log = get_logger("sim.servers")
 SCENARIO_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$"
 _SCENARIO_NAME = re.compile(SCENARIO_NAME_PATTERN)
 
+# How long an abort waits for the exposures it cancelled to be over before it answers.
+ABORT_SETTLE_S = 10.0
+
 
 # --------------------------------------------------------------------------------------------
 # Arguments of each command (validated strictly: unknown keys are errors, a number is a JSON
@@ -222,6 +225,7 @@ class Observatory:
         self._render_lock = threading.Lock()
         self._exposing: set[str] = set()
         self._cancels: dict[str, threading.Event] = {}    # request id → its render's cancel
+        self._ended: dict[str, asyncio.Event] = {}         # request id → set once it is over
         self._mask: tuple[World, np.ndarray] | None = None
         self._loading = False
 
@@ -309,6 +313,7 @@ class Observatory:
         cancel = threading.Event()
         self._exposing.add(req.id)
         self._cancels[req.id] = cancel
+        self._ended[req.id] = asyncio.Event()
         rlog = log.bind(request_id=req.id)
         rlog.info("expose_start", t_s=t0, duration_s=duration, subarray=settings.subarray,
                   itime_s=settings.itime_s, coadds=settings.coadds)
@@ -338,6 +343,9 @@ class Observatory:
         finally:
             self._exposing.discard(req.id)
             self._cancels.pop(req.id, None)
+            ended = self._ended.pop(req.id, None)
+            if ended is not None:
+                ended.set()
         s = settings
         result = {
             "origin_px": list(s.origin_px),
@@ -399,7 +407,17 @@ class Observatory:
             await asyncio.sleep(delay)
         targets = ([a.request_id] if a.request_id
                    else self.servers["camera"].in_progress("expose"))
+        ends = [self._ended[rid] for rid in targets if rid in self._ended]
         aborted = self._cancel_exposures(targets)
+        # answered once they are over (a render stops at its next check): a configure sent
+        # after this reply finds the camera free
+        if ends:
+            try:
+                await asyncio.wait_for(asyncio.gather(*(e.wait() for e in ends)),
+                                       ABORT_SETTLE_S)
+            except TimeoutError:
+                log.error("abort_unsettled", request_id=req.id, aborted=aborted,
+                          waited_s=ABORT_SETTLE_S)
         log.info("abort", request_id=req.id, aborted=aborted)
         return {"aborted": aborted}
 
