@@ -178,9 +178,20 @@ class Engine:
         return await self._begin("calibrate_matrix", Trigger.CALIBRATE_MATRIX, overrides)
 
     async def _instruments_answer(self, what: str) -> None:
-        """Ping both instruments now; refuse `what` at once when one does not answer."""
-        health = await self.health.check()
-        down = [f"{name} ({h['endpoint']}): {h.get('error') or 'no answer'}"
+        """Ping both instruments now; refuse `what` at once when one does not answer.  A
+        camera still busy with the last abort (sent, not answered yet) is given the time the
+        abort is given: a configure before it ends would be refused as busy."""
+        pending = self._camera_abort
+        if pending is not None and not pending.done():
+            self._log.info("waiting_for_camera_abort", before=what)
+            await asyncio.wait([pending], timeout=ABORT_CAMERA_TIMEOUT_S)
+        # one already known down is refused without waiting for another ping to time out;
+        # otherwise a fresh round of pings says whether both answer now
+        health = self.health.as_dict()
+        if not any(h["state"] == "down" for h in health.values()):
+            health = await self.health.check()
+        down = [f"{name} ({h['endpoint']}) does not answer: {h.get('error') or 'no answer'}"
+                + (f" (for {h['down_for_s']:.0f} s)" if h.get("down_for_s") else "")
                 for name, h in health.items() if not h["ok"]]
         if down:
             raise EngineError("instrument", f"not {what}: {'; '.join(down)}")
