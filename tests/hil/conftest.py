@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import sys
 import time
 import tomllib
 from collections.abc import AsyncIterator, Callable, Iterator
@@ -27,6 +29,19 @@ class Rig:
     data_root: Path
     client: DaemonClient
     control: RequestClient
+
+    @classmethod
+    def connect(cls, sim: launch.Process, daemon: launch.Process, data_root: Path) -> Rig:
+        """Clients of these processes (close() them)."""
+        client = DaemonClient(daemon.ready["command"], token="hil-test@localhost/1",
+                              timeout_s=20.0, telemetry_endpoint=daemon.ready["telemetry"])
+        control = RequestClient(sim.ready["control"], name="control", timeout_s=20.0)
+        return cls(sim, daemon, data_root, client, control)
+
+    def close(self) -> None:
+        """Close both clients."""
+        self.client.close()
+        self.control.close()
 
     async def truth(self) -> dict[str, Any]:
         """The simulator's truth now (its control port)."""
@@ -60,6 +75,65 @@ class Rig:
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"sequence still {status['state']!r}")
                 await sub.next(timeout_s=1.0)
+
+
+class SimView:
+    """The simulator's own view: its telescope (moves counted) and its camera (exposures)."""
+
+    def __init__(self, rig: Rig) -> None:
+        self.rig = rig
+        self.tel = RequestClient(rig.sim.ready["telescope"], name="telescope", timeout_s=20.0)
+        self.cam = RequestClient(rig.sim.ready["camera"], name="camera", timeout_s=20.0)
+
+    async def moves(self) -> int:
+        return int((await self.tel.request("position")).result["n_offsets"])
+
+    async def actual_px(self) -> tuple[float, float]:
+        a = (await self.rig.truth())["offsets_actual_px"]
+        return (float(a[0]), float(a[1]))
+
+    async def exposing(self) -> set[str]:
+        return set((await self.cam.request("status")).result["exposing"])
+
+    async def until_exposing_other_than(self, before: set[str], timeout_s: float = 60.0
+                                        ) -> str:
+        """The id of an exposure that began after `before` was seen (one round trip a poll)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            now = await self.exposing() - before
+            if now:
+                return sorted(now)[0]
+            assert time.monotonic() < deadline, "the daemon started no new exposure"
+
+    async def until_idle_camera(self, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while await self.exposing():
+            assert time.monotonic() < deadline, "the camera never ended its exposure"
+
+    async def until_moves(self, n: int, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while await self.moves() < n:
+            assert time.monotonic() < deadline, f"the telescope never reached {n} moves"
+
+    def close(self) -> None:
+        self.tel.close()
+        self.cam.close()
+
+
+# the simulator's pointing error per offset is 1 mas rms per axis (0.1 px): a star brought back
+# lands within a few of those of where it was
+BACK_PX = 0.6
+
+
+def near_px(a: tuple[float, float], b: tuple[float, float], tol: float = BACK_PX) -> bool:
+    """Whether two positions (px) are within `tol` of each other."""
+    return math.hypot(a[0] - b[0], a[1] - b[1]) < tol
+
+
+def report(capsys: pytest.CaptureFixture[str], text: str) -> None:
+    """A measured figure on the test's output (timings are reported, never asserted)."""
+    with capsys.disabled():
+        sys.stderr.write(f"\n[{text}]\n")
 
 
 def daemon_config(tmp: Path, overrides: dict[str, dict[str, Any]]) -> Path:
@@ -119,9 +193,6 @@ async def rig(rig_factory: Callable[..., tuple[launch.Process, launch.Process]],
               tmp_path: Path) -> AsyncIterator[Rig]:
     """keck-oct2015 on the fast profile, a daemon on it, and clients."""
     sim, daemon = rig_factory()
-    client = DaemonClient(daemon.ready["command"], token="hil-test@localhost/1",
-                          timeout_s=20.0, telemetry_endpoint=daemon.ready["telemetry"])
-    control = RequestClient(sim.ready["control"], name="control", timeout_s=20.0)
-    yield Rig(sim, daemon, tmp_path / "rig0" / "data", client, control)
-    client.close()
-    control.close()
+    rig = Rig.connect(sim, daemon, tmp_path / "rig0" / "data")
+    yield rig
+    rig.close()

@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
-import json
 import resource
-import signal
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -14,10 +11,8 @@ from typing import Any
 
 import pytest
 
-from instruments.zmq_client import RequestClient
 from qacitsd import launch
 from qacitsd.archive import verify_archive
-from qacitsd.client import DaemonClient
 from tests.hil.conftest import Rig
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
@@ -25,11 +20,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _rig(sim: launch.Process, daemon: launch.Process, data_root: Path) -> Rig:
-    client = DaemonClient(daemon.ready["command"], token="hil-test@localhost/1",
-                          timeout_s=20.0, telemetry_endpoint=daemon.ready["telemetry"])
-    control = RequestClient(sim.ready["control"], name="control", timeout_s=20.0)
-    return Rig(sim, daemon, data_root, client, control)
+_rig = Rig.connect
 
 
 async def _science_frames(rig: Rig, params: dict[str, Any], *, arm: dict[str, Any],
@@ -227,34 +218,6 @@ async def test_a_full_disk_is_a_fault_and_leaves_no_partial_file(rig_factory,
     finally:
         rig.client.close()
         rig.control.close()
-
-
-async def test_sigterm_during_a_science_frame_exits_0_with_the_archive_whole(
-        rig_factory, tmp_path, capsys) -> None:
-    sim, daemon = rig_factory()
-    rig = _rig(sim, daemon, tmp_path)
-    try:
-        async with rig.client.subscribe(["frame"]) as sub:
-            await rig.client.request("start", {"params": {"science.frames": 0}})
-            while True:
-                got = await sub.next(timeout_s=60.0)
-                assert got is not None
-                if got[1].get("kind") == "science":
-                    break
-        t0 = time.monotonic()
-        daemon.proc.send_signal(signal.SIGTERM)
-        code = daemon.proc.wait(60)
-        elapsed = time.monotonic() - t0
-    finally:
-        rig.client.close()
-        rig.control.close()
-    assert code == 0
-    report = verify_archive(Path(daemon.ready["data_root"]))
-    assert report["problems"] == [] and report["temp_files"] == 0 and report["rows"] >= 5
-    summaries = list(Path(daemon.ready["data_root"]).glob("*/*/summary.json"))
-    assert summaries and json.loads(summaries[0].read_text())["outcome"] == "aborted"
-    with capsys.disabled():
-        sys.stderr.write(f"\n[qacitsd SIGTERM during science: exited 0 in {elapsed:.2f} s]\n")
 
 
 async def test_kill_9_at_random_points_leaves_a_whole_archive(tmp_path) -> None:

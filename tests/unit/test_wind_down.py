@@ -339,3 +339,17 @@ async def test_a_failing_state_listener_is_logged_at_error() -> None:
     assert failed and all(e["log_level"] == "error" for e in failed)
     assert "systemd went away" in failed[0]["error"] and failed[0]["state"] == "calibrating"
     assert engine.state is State.IDLE
+
+
+async def test_an_abort_mid_matrix_brings_the_star_back_to_the_centre() -> None:
+    engine, sky, rec = _rig(**{"matrix.frames_per_point": 1})
+    await engine.calibrate_matrix()
+    await rec.wait_for(lambda: len(rec.frames("matrix")) >= 2)   # at the second point
+    ledger = engine.telescope.ledger
+    assert ledger is not None and ledger.excursion is not None
+    assert ledger.excursion.opened_by == "matrix_point"
+    centre = ledger.excursion.anchor_px
+    await engine.abort("matrix interrupted")
+    await _finished(engine)
+    assert sky.telescope.position_px == pytest.approx(centre, abs=1e-9)
+    assert _kinds(engine)[-1] == "return"

@@ -1,0 +1,108 @@
+"""Instrument health against real processes: a simulator frozen (SIGSTOP), then killed (kill -9).
+
+The case prints how soon the daemon saw each, in wall time and against the frame's expected
+sky time: `down` in status within a ping or two, a fault within the margin (seconds, not
+minutes), and a `start` refused at once while the instruments are gone.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from qacitsd.client import DaemonError
+from tests.hil.conftest import Rig, report
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
+
+MARGIN_S = 5.0
+# pings every second, 2 s each at most, an instrument silent for 5 s is lost
+HEALTH = {"daemon": {"health_interval_s": 1.0, "health_timeout_s": 2.0,
+                     "instrument_margin_s": MARGIN_S}}
+
+
+async def _until(rig: Rig, topics: list[str], done: Callable[[str, dict[str, Any]], bool],
+                 timeout_s: float = 60.0) -> dict[str, Any]:
+    """The telemetry event that `done` accepts (waited for, never slept for)."""
+    deadline = time.monotonic() + timeout_s
+    async with rig.client.subscribe(topics) as sub:
+        while True:
+            remaining = deadline - time.monotonic()
+            assert remaining > 0, f"no such event on {topics} within {timeout_s:g} s"
+            got = await sub.next(timeout_s=remaining)
+            if got is not None and done(*got):
+                return got[1]
+
+
+def _states(status: dict[str, Any]) -> dict[str, str]:
+    return {name: h["state"] for name, h in status["instruments"].items()}
+
+
+async def test_a_frozen_then_killed_simulator_is_down_in_seconds_and_faults_the_sequence(
+        rig_factory, tmp_path, capsys) -> None:
+    sim, daemon = rig_factory(config=HEALTH)
+    rig = Rig.connect(sim, daemon, tmp_path)
+    try:
+        status = await rig.client.request("status")
+        assert _states(status) == {"camera": "ok", "telescope": "ok"}
+        assert status["instruments"]["camera"]["boot_id"] == sim.ready["boot_id"]
+        await rig.client.request("start", {"params": {"science.frames": 0}})
+        await _until(rig, ["frame"], lambda t, d: d.get("kind") == "science")
+        camera = (await rig.client.request("status"))["instruments"]["camera"]
+        expected_s = float((camera.get("exposure") or {}).get("expected_s") or 46.0)
+
+        # SIGSTOP: the process is there and its ports are open, but nothing answers
+        t0 = time.monotonic()
+        sim.proc.send_signal(signal.SIGSTOP)
+        try:
+            await _until(rig, ["health"], lambda t, d: d["state"] == "down")
+            frozen_down_s = time.monotonic() - t0
+            await _until(rig, ["state"], lambda t, d: d["state"] == "fault")
+            frozen_fault_s = time.monotonic() - t0
+            status = await rig.client.request("status")
+        finally:
+            sim.proc.send_signal(signal.SIGCONT)
+        assert status["fault"]["code"] == "instrument_lost", status["fault"]
+        assert "no answer for" in status["fault"]["reason"]
+        assert _states(status) == {"camera": "down", "telescope": "down"}
+        # the issue's bound: within the frame's expected time plus the margin
+        assert frozen_fault_s < expected_s + MARGIN_S
+        await _until(rig, ["health"], lambda t, d: d["instrument"] == "camera"
+                     and d["state"] == "ok")
+        await rig.client.request("resume")
+        await _until(rig, ["frame"], lambda t, d: d.get("kind") == "science")
+
+        # kill -9 during science
+        t1 = time.monotonic()
+        sim.kill()
+        await _until(rig, ["health"], lambda t, d: d["state"] == "down")
+        killed_down_s = time.monotonic() - t1
+        await _until(rig, ["state"], lambda t, d: d["state"] == "fault")
+        killed_fault_s = time.monotonic() - t1
+        status = await rig.client.request("status")
+        assert status["fault"]["code"] in ("instrument_lost", "camera_timeout",
+                                           "instrument_timeout"), status["fault"]
+        assert killed_fault_s < expected_s + MARGIN_S
+        for name, health in status["instruments"].items():
+            assert health["state"] == "down" and not health["ok"], (name, health)
+            assert "no answer" in health["error"]
+        await rig.client.request("abort", {"reason": "the simulator is gone"})
+
+        # idle, the instruments gone: start is refused at once, and says why
+        t2 = time.monotonic()
+        with pytest.raises(DaemonError) as err:
+            await rig.client.request("start", {"params": {}})
+        refused_s = time.monotonic() - t2
+        assert err.value.code == "instrument" and "camera" in err.value.message
+        assert "does not answer" in err.value.message
+        assert (await rig.client.request("status"))["state"] == "idle"
+    finally:
+        rig.close()
+    report(capsys, f"science frame of {expected_s:.0f} s sky, margin {MARGIN_S:g} s: SIGSTOP "
+                   f"-> down after {frozen_down_s:.1f} s, fault after {frozen_fault_s:.1f} s "
+                   f"wall; kill -9 -> down after {killed_down_s:.1f} s, fault after "
+                   f"{killed_fault_s:.1f} s wall; start refused after {refused_s * 1e3:.0f} ms")
