@@ -95,6 +95,7 @@ class HealthMonitor:
         self.on_round: list[Callable[[], Awaitable[None]]] = []   # after every round
         self.rounds = 0
         self._states = {name: UNKNOWN for name in self.instruments}
+        self._reported_boots = {name: 0 for name in self.instruments}
         self._log = get_logger("qacitsd.health")
 
     @property
@@ -113,17 +114,17 @@ class HealthMonitor:
         rec.last_answer_utc = datetime.now(UTC).isoformat(timespec="milliseconds")
         rec.failing_since_mono = None
 
-    async def _ping_one(self, name: str) -> None:
+    async def _ping_one(self, name: str, timeout_s: float) -> None:
         rec = self.records[name]
         t0 = self.clock()
         try:
-            answer = await asyncio.wait_for(self.instruments[name].ping(), self.timeout_s)
+            answer = await asyncio.wait_for(self.instruments[name].ping(), timeout_s)
         except InstrumentRestarted as exc:
             # it answered, with a new boot id: alive, and what it held before is lost
             self._ok(rec, t0, exc.new_boot_id, restarted=True)
             rec.error = f"restarted (boot id {exc.old_boot_id} -> {exc.new_boot_id})"
         except TimeoutError:
-            self._failed(rec, t0, f"no answer to ping within {self.timeout_s:g} s")
+            self._failed(rec, t0, f"no answer to ping within {timeout_s:g} s")
         except Exception as exc:   # the instrument's own error reply, or a transport error
             self._failed(rec, t0, f"{type(exc).__name__}: {exc}")
         else:
@@ -148,20 +149,31 @@ class HealthMonitor:
         if rec.failing_since_mono is None:
             rec.failing_since_mono = t0
 
-    async def check(self) -> dict[str, dict[str, Any]]:
-        """One round now: every instrument pinged at once; the status of each."""
-        boots = {n: (r.boot_id, r.boot_changes) for n, r in self.records.items()}
-        await asyncio.gather(*(self._ping_one(n) for n in self.instruments))
+    async def check(self, *, down_timeout_s: float | None = None) -> dict[str, dict[str, Any]]:
+        """One round now: every instrument pinged at once; the status of each.
+
+        `down_timeout_s` bounds the pings of instruments known down (a caller that must answer
+        at once: a live one answers in milliseconds, a dead one costs no more than this).
+        """
+        now = self.clock()
+        bounds = {n: (min(self.timeout_s, down_timeout_s)
+                      if down_timeout_s is not None and r.state(now, self.fresh_s) == DOWN
+                      else self.timeout_s) for n, r in self.records.items()}
+        await asyncio.gather(*(self._ping_one(n, bounds[n]) for n in self.instruments))
         self.rounds += 1
         now = self.clock()
         for name, rec in self.records.items():
+            # what was reported is kept per instrument, not per round: two rounds at once
+            # (the pinger's and a start's) report a change once
             state = rec.state(now, self.fresh_s)
-            changed_boot = rec.boot_changes != boots[name][1]
+            changed_boot = rec.boot_changes != self._reported_boots[name]
             if state != self._states[name] or changed_boot:
                 before, self._states[name] = self._states[name], state
+                self._reported_boots[name] = rec.boot_changes
                 info = {"instrument": name, "state": state, "previous": before,
                         "restarted": changed_boot, **self.instrument_dict(name, now)}
-                log = self._log.warning if state != OK or changed_boot else self._log.info
+                log = (self._log.error if state == DOWN else
+                       self._log.warning if changed_boot else self._log.info)
                 log("instrument_health", **info)
                 for hook in self.on_change:
                     await hook(name, info)

@@ -33,6 +33,7 @@ from qacitsd.settings import Settings, SettingsError, flatten, with_overrides
 
 ABORT_CAMERA_TIMEOUT_S = 10.0
 SHUTDOWN_CAMERA_WAIT_S = 2.0
+QUICK_PING_S = 0.5             # start/resume: the ping of an instrument known down
 RETURN_TINY_PX = 1e-3          # a return smaller than this is not sent
 
 Ending = tuple[str, str, tuple[str, str] | None]   # outcome, reason, (fault code, reason)
@@ -185,11 +186,9 @@ class Engine:
         if pending is not None and not pending.done():
             self._log.info("waiting_for_camera_abort", before=what)
             await asyncio.wait([pending], timeout=ABORT_CAMERA_TIMEOUT_S)
-        # one already known down is refused without waiting for another ping to time out;
-        # otherwise a fresh round of pings says whether both answer now
-        health = self.health.as_dict()
-        if not any(h["state"] == "down" for h in health.values()):
-            health = await self.health.check()
+        # a fresh round of pings says whether both answer now; one known down is given
+        # a short ping only (it may just have come back): the refusal comes at once
+        health = await self.health.check(down_timeout_s=QUICK_PING_S)
         down = [f"{name} ({h['endpoint']}) does not answer: {h.get('error') or 'no answer'}"
                 + (f" (for {h['down_for_s']:.0f} s)" if h.get("down_for_s") else "")
                 for name, h in health.items() if not h["ok"]]
