@@ -115,6 +115,18 @@ class SimView:
         while await self.moves() < n:
             assert time.monotonic() < deadline, f"the telescope never reached {n} moves"
 
+    async def stall_next_exposure(self, inject: dict[str, Any] | None = None) -> str:
+        """Pause the daemon at its frame boundary, arm a stall (and `inject`), resume it, and
+        return the id of the exposure that then hangs: the daemon is mid-exposure, with no
+        move under way, until it is aborted (no race with an exposure already in flight)."""
+        client = self.rig.client
+        await client.request("pause")
+        await self.rig.wait_state({"paused"}, timeout_s=60.0)
+        await self.rig.control.request("inject", {"stall_expose_s": 60.0, **(inject or {})})
+        before = await self.exposing()
+        await client.request("resume")
+        return await self.until_exposing_other_than(before)
+
     def close(self) -> None:
         self.tel.close()
         self.cam.close()

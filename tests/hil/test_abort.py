@@ -78,10 +78,7 @@ async def test_abort_is_answered_before_a_slow_camera_answers_it(rig: Rig, sim: 
             assert got is not None
             if got[1].get("kind") == "science":
                 break
-        before = await sim.exposing()
-        await rig.control.request("inject", {"stall_expose_s": 60.0,
-                                             "abort_delay_s": camera_abort_s})
-        stalled = await sim.until_exposing_other_than(before)
+        stalled = await sim.stall_next_exposure({"abort_delay_s": camera_abort_s})
         moves = await sim.moves()
         t0 = time.monotonic()
         reply = await rig.client.request("abort", {"reason": f"slow camera {camera_abort_s:g}"})
@@ -137,7 +134,7 @@ async def test_abort_mid_sky_nod_brings_the_star_back_where_it_was(rig: Rig, sim
 
 PHASES = {
     # phase: the event after which the next exposure stalls (the abort comes during it)
-    "calibration": lambda t, d: t == "sequence" and d.get("event") == "start",
+    "calibration": lambda t, d: t == "state" and d["state"] == "calibrating",
     "optimization": lambda t, d: t == "state" and d["state"] == "optimizing",
     "science": lambda t, d: t == "frame" and d.get("kind") == "science",
 }
@@ -155,9 +152,7 @@ async def test_no_move_after_the_abort_but_the_return(rig: Rig, sim: SimView, ph
             assert got is not None
             if armed_after(*got):
                 break
-        before = await sim.exposing()
-        await rig.control.request("inject", {"stall_expose_s": 60.0})
-    await sim.until_exposing_other_than(before)
+    await sim.stall_next_exposure()
     at_ack_px, moves = await sim.actual_px(), await sim.moves()
     reply = await rig.client.request("abort", {"reason": f"abort in {phase}"})
     assert reply["state"] in ("aborting", "idle")

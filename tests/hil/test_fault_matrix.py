@@ -75,7 +75,8 @@ async def _arm(rig: Rig, view: SimView, params: dict[str, Any], after: Event | N
     start); the exposures in flight just before it was armed."""
     if after is None:
         before = await view.exposing()
-        await rig.control.request("inject", inject)
+        if inject:
+            await rig.control.request("inject", inject)
         await rig.client.request("start", {"params": params})
         return before
     async with rig.client.subscribe(["frame", "state"]) as sub:
@@ -86,7 +87,8 @@ async def _arm(rig: Rig, view: SimView, params: dict[str, Any], after: Event | N
             if after(*got):
                 break
         before = await view.exposing()
-        await rig.control.request("inject", inject)
+        if inject:
+            await rig.control.request("inject", inject)
     return before
 
 
@@ -170,10 +172,10 @@ async def test_sigterm_winds_down_exits_0_and_leaves_a_whole_archive(
     view = SimView(rig)
     try:
         start_px, moves0 = await view.actual_px(), await view.moves()
-        # mid-exposure, the frame stalled (in calibration the second sky frame: the first
-        # is on disk, the star away)
-        before = await _arm(rig, view, {"science.frames": 0}, after, {"stall_expose_s": 60.0})
-        await view.until_exposing_other_than(before)
+        # mid-exposure, the frame stalled (in calibration a sky frame after the first: that
+        # one is on disk, the star away)
+        await _arm(rig, view, {"science.frames": 0}, after, {})
+        await view.stall_next_exposure()
         at_signal_px, moves1 = await view.actual_px(), await view.moves()
         t0 = time.monotonic()
         daemon.proc.send_signal(signal.SIGTERM)

@@ -160,7 +160,7 @@ async def test_a_rejected_nod_back_faults_and_the_star_still_returns() -> None:
     await _finished(engine)
     assert engine.state is State.FAULT
     assert sky.telescope.position_px == pytest.approx(ORIGIN, abs=1e-9)
-    with pytest.raises(EngineError, match="no_calibration|calibration"):
+    with pytest.raises(EngineError, match="a calibration"):
         await engine.resume()
 
 
@@ -242,6 +242,10 @@ async def test_return_is_refused_while_a_sequence_runs_or_is_paused() -> None:
     with pytest.raises(EngineError, match="no return while calibrating") as err:
         await engine.return_star()
     assert err.value.code == "busy"
+    await engine.pause()
+    await rec.wait_for(lambda: engine.state is State.PAUSED)
+    with pytest.raises(EngineError, match="no return while paused"):
+        await engine.return_star()
     await engine.abort()
     await _finished(engine)
 
