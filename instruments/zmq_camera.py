@@ -256,7 +256,7 @@ class ZmqCamera(ZmqDriver, Camera):
                 try:
                     await self.client.request("abort", {"request_id": rid}, retries=0)
                 except Exception as abort_exc:  # best effort: the fresh start is what matters
-                    self.log.warning("abort_failed", error=str(abort_exc))
+                    self.log.error("abort_failed", request_id=rid, error=str(abort_exc))
                 if restarts > self.expose_restarts:
                     raise InstrumentTimeout(
                         self.name, self.endpoint, "expose", exc.timeout_s,

@@ -46,7 +46,7 @@ class ZmqTelescope(ZmqDriver, Telescope):
                 pos = (await self.client.request("position")).result["position_px"]
                 position = _pair(pos)
             except Exception as exc:  # best effort: the restart is what must be reported
-                self._driver_log.warning("position_after_restart_unknown", error=str(exc))
+                self._driver_log.error("position_after_restart_unknown", error=str(exc))
         raise InstrumentRestarted(self.name, self.endpoint, old_boot_id, new_boot_id,
                                   position_px=position, command=command)
 

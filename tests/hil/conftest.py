@@ -184,6 +184,30 @@ def start_rig(tmp: Path, *, scenario: str = "keck-oct2015", profile: str = "fast
     return sim, daemon
 
 
+def module_processes(tmp_path_factory: pytest.TempPathFactory, name: str,
+                     config: dict[str, dict[str, Any]] | None = None
+                     ) -> Iterator[tuple[launch.Process, launch.Process, Path]]:
+    """One simulator and one daemon for a module's tests (for a module-scoped fixture)."""
+    tmp = tmp_path_factory.mktemp(name)
+    sim, daemon = start_rig(tmp, config=config)
+    yield sim, daemon, tmp
+    daemon.stop()
+    sim.stop()
+
+
+async def until_event(rig: Rig, topics: list[str], accept: Callable[[str, dict[str, Any]], bool],
+                      timeout_s: float = 60.0) -> dict[str, Any]:
+    """The data of the next telemetry event that `accept` takes (waited for, never slept for)."""
+    deadline = time.monotonic() + timeout_s
+    async with rig.client.subscribe(topics) as sub:
+        while True:
+            remaining = deadline - time.monotonic()
+            assert remaining > 0, f"no such event on {topics} within {timeout_s:g} s"
+            got = await sub.next(timeout_s=remaining)
+            if got is not None and accept(*got):
+                return got[1]
+
+
 @pytest.fixture
 def rig_factory(tmp_path: Path) -> Iterator[Callable[..., tuple[launch.Process,
                                                                  launch.Process]]]:

@@ -12,12 +12,11 @@ import sys
 import time
 from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from qacitsd import launch
-from tests.hil.conftest import Rig, SimView, near_px, report, start_rig
+from tests.hil.conftest import Rig, SimView, module_processes, near_px, report
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -28,11 +27,7 @@ BIN = Path(sys.executable).parent
 def processes(tmp_path_factory: pytest.TempPathFactory
               ) -> Iterator[tuple[launch.Process, launch.Process, Path]]:
     """One simulator and one daemon for the module (each test leaves the daemon idle)."""
-    tmp = tmp_path_factory.mktemp("abort")
-    sim, daemon = start_rig(tmp)
-    yield sim, daemon, tmp
-    daemon.stop()
-    sim.stop()
+    yield from module_processes(tmp_path_factory, "abort")
 
 
 @pytest.fixture
@@ -51,18 +46,6 @@ def sim(rig: Rig) -> Iterator[SimView]:
     s = SimView(rig)
     yield s
     s.close()
-
-
-async def _event(rig: Rig, topics: list[str], accept: Any, timeout_s: float = 60.0
-                 ) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    async with rig.client.subscribe(topics) as sub:
-        while True:
-            remaining = deadline - time.monotonic()
-            assert remaining > 0, f"no such event on {topics}"
-            got = await sub.next(timeout_s=remaining)
-            if got is not None and accept(got[0], got[1]):
-                return got[1]
 
 
 # ------------------------------------------------------------------------------ a slow camera

@@ -32,7 +32,7 @@ import pytest
 from qacitsd import launch
 from qacitsd.archive import verify_archive
 from qacitsd.client import DaemonError
-from tests.hil.conftest import Rig, SimView, daemon_config, near_px, report, start_rig
+from tests.hil.conftest import Rig, SimView, daemon_config, module_processes, near_px, report
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -52,11 +52,8 @@ SCIENCE: Event = lambda t, d: t == "frame" and d.get("kind") == "science"     # 
 @pytest.fixture(scope="module")
 def processes(tmp_path_factory: pytest.TempPathFactory
               ) -> Iterator[tuple[launch.Process, launch.Process, Path]]:
-    tmp = tmp_path_factory.mktemp("matrix")
-    sim, daemon = start_rig(tmp, config=CONFIG)
-    yield sim, daemon, tmp
-    daemon.stop()
-    sim.stop()
+    """One simulator and one daemon (with CONFIG) for the shared cases."""
+    yield from module_processes(tmp_path_factory, "matrix", CONFIG)
 
 
 @pytest.fixture

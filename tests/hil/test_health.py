@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import signal
 import time
-from collections.abc import Callable
 from typing import Any
 
 import pytest
 
 from qacitsd.client import DaemonError
-from tests.hil.conftest import Rig, report
+from tests.hil.conftest import Rig, report, until_event
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -23,19 +22,6 @@ MARGIN_S = 5.0
 # pings every second, 2 s each at most, an instrument silent for 5 s is lost
 HEALTH = {"daemon": {"health_interval_s": 1.0, "health_timeout_s": 2.0,
                      "instrument_margin_s": MARGIN_S}}
-
-
-async def _until(rig: Rig, topics: list[str], done: Callable[[str, dict[str, Any]], bool],
-                 timeout_s: float = 60.0) -> dict[str, Any]:
-    """The telemetry event that `done` accepts (waited for, never slept for)."""
-    deadline = time.monotonic() + timeout_s
-    async with rig.client.subscribe(topics) as sub:
-        while True:
-            remaining = deadline - time.monotonic()
-            assert remaining > 0, f"no such event on {topics} within {timeout_s:g} s"
-            got = await sub.next(timeout_s=remaining)
-            if got is not None and done(*got):
-                return got[1]
 
 
 def _states(status: dict[str, Any]) -> dict[str, str]:
@@ -51,7 +37,7 @@ async def test_a_frozen_then_killed_simulator_is_down_in_seconds_and_faults_the_
         assert _states(status) == {"camera": "ok", "telescope": "ok"}
         assert status["instruments"]["camera"]["boot_id"] == sim.ready["boot_id"]
         await rig.client.request("start", {"params": {"science.frames": 0}})
-        await _until(rig, ["frame"], lambda t, d: d.get("kind") == "science")
+        await until_event(rig, ["frame"], lambda t, d: d.get("kind") == "science")
         camera = (await rig.client.request("status"))["instruments"]["camera"]
         expected_s = float((camera.get("exposure") or {}).get("expected_s") or 46.0)
 
@@ -59,9 +45,9 @@ async def test_a_frozen_then_killed_simulator_is_down_in_seconds_and_faults_the_
         t0 = time.monotonic()
         sim.proc.send_signal(signal.SIGSTOP)
         try:
-            await _until(rig, ["health"], lambda t, d: d["state"] == "down")
+            await until_event(rig, ["health"], lambda t, d: d["state"] == "down")
             frozen_down_s = time.monotonic() - t0
-            await _until(rig, ["state"], lambda t, d: d["state"] == "fault")
+            await until_event(rig, ["state"], lambda t, d: d["state"] == "fault")
             frozen_fault_s = time.monotonic() - t0
             status = await rig.client.request("status")
         finally:
@@ -71,17 +57,17 @@ async def test_a_frozen_then_killed_simulator_is_down_in_seconds_and_faults_the_
         assert _states(status) == {"camera": "down", "telescope": "down"}
         # the issue's bound: within the frame's expected time plus the margin
         assert frozen_fault_s < expected_s + MARGIN_S
-        await _until(rig, ["health"], lambda t, d: d["instrument"] == "camera"
+        await until_event(rig, ["health"], lambda t, d: d["instrument"] == "camera"
                      and d["state"] == "ok")
         await rig.client.request("resume")
-        await _until(rig, ["frame"], lambda t, d: d.get("kind") == "science")
+        await until_event(rig, ["frame"], lambda t, d: d.get("kind") == "science")
 
         # kill -9 during science
         t1 = time.monotonic()
         sim.kill()
-        await _until(rig, ["health"], lambda t, d: d["state"] == "down")
+        await until_event(rig, ["health"], lambda t, d: d["state"] == "down")
         killed_down_s = time.monotonic() - t1
-        await _until(rig, ["state"], lambda t, d: d["state"] == "fault")
+        await until_event(rig, ["state"], lambda t, d: d["state"] == "fault")
         killed_fault_s = time.monotonic() - t1
         status = await rig.client.request("status")
         assert status["fault"]["code"] in ("instrument_lost", "camera_timeout",

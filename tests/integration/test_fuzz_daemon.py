@@ -62,13 +62,13 @@ TRIED: Counter[str] = Counter()   # requests sent, per command
 ANSWERS: Counter[str] = Counter()   # their replies: ok, or the error code
 
 COMMANDS = ["ping", "status", "get", "set", "start", "calibrate", "calibrate_matrix", "pause",
-            "resume", "stop", "abort", "offset", "unlock"]
+            "resume", "stop", "abort", "offset", "return", "unlock"]
 PARAMS_COMMANDS = {"set", "start", "calibrate", "calibrate_matrix"}
-NO_ARGS = {"ping", "status", "pause", "resume", "stop"}
+NO_ARGS = {"ping", "status", "pause", "resume", "stop", "return"}
 # error codes the daemon answers with (the wire's, the lock's and the engine's); `internal`
 # means a handler crashed, and is never among them
 CODES = WIRE_CODES | {"locked", "illegal_transition", "no_calibration", "offset_refused",
-                      "instrument", "aborted"}
+                      "instrument", "aborted", "busy", "no_sequence", "star_away"}
 DEFAULTS = flatten(SequenceParams())
 PARAM_KEYS = sorted(DEFAULTS)
 ALICE, BOB = "alice@lab/0001", "bob@lab/0002"
@@ -251,8 +251,11 @@ def typed_args(rng: random.Random, command: str, pieces: list[str]) -> str:
         return _object([('"key"', _some(rng, pieces, json.dumps(rng.choice(PARAM_KEYS)), 0.1,
                                         0.2))])
     if command == "abort":
-        return _object([('"reason"', _some(rng, pieces, json.dumps(f"fuzz {rng.random()}"),
-                                           0.1, 0.2))])
+        pairs = [('"reason"', _some(rng, pieces, json.dumps(f"fuzz {rng.random()}"), 0.1, 0.2))]
+        if rng.random() < 0.3:
+            pairs.append(('"leave"', _some(rng, pieces, rng.choice(["true", "false"]), 0.1,
+                                           0.1)))
+        return _object(pairs)
     if command == "unlock":
         return _object([('"force"', _some(rng, pieces, rng.choice(["true", "false"]), 0.1,
                                           0.1))])
@@ -327,7 +330,9 @@ def must_refuse(command: str, args: Any) -> bool:
     if command == "get":
         return set(args) - {"key"} != set() or not isinstance(args.get("key"), str | None)
     if command == "abort":
-        return set(args) - {"reason"} != set() or not isinstance(args.get("reason", ""), str)
+        return (set(args) - {"reason", "leave"} != set()
+                or not isinstance(args.get("reason", ""), str)
+                or type(args.get("leave", False)) is not bool)
     if command == "unlock":
         return set(args) - {"force"} != set() or type(args.get("force", False)) is not bool
     return False

@@ -263,9 +263,43 @@ def test_status_rendering_names_the_lock_holder_and_failed_instruments() -> None
     assert "held by bob@host (for its sequence)" in text
 
 
+def test_status_says_an_instrument_is_down_how_long_and_an_overdue_exposure() -> None:
+    snapshot = {
+        "state": "science",
+        "instruments": {
+            "camera": {"state": "ok", "ok": True, "last_answer_age_s": 0.4,
+                       "exposure": {"elapsed_s": 70.0, "expected_s": 46.0, "overdue_s": 24.0}},
+            "telescope": {"state": "down", "ok": False, "down_for_s": 12.3,
+                          "error": "no answer to ping within 3 s", "restarts": 1}},
+        "moves": {"net_px": [0.4, -0.3], "by_kind": {"sky_nod": {"n": 1, "net_px": [600, 600]}},
+                  "away": {"opened_by": "sky_nod", "away_px": [600.0, 600.0]},
+                  "returned": {"outcome": "not_returned", "reason": "the telescope restarted"}},
+        "transparency": {"ratio": 0.62}}
+    text = "\n".join(status_lines(snapshot))
+    assert "camera: ok (answered 0.4 s ago), exposure OVERDUE by 24 s" in text
+    assert "telescope: DOWN for 12 s (no answer to ping within 3 s), restarted ×1" in text
+    assert "STAR AWAY since the sky_nod by (+600.0, +600.0) px: `qacits return`" in text
+    assert "return: not_returned (the telescope restarted)" in text
+    assert "region flux 0.62 ×" in text
+    terse = status_terse(snapshot)
+    assert "DOWN=telescope" in terse and "star=AWAY" in terse
+    view = WatchView()
+    view.apply_status(snapshot)
+    view.apply("heartbeat", {"instruments": "not a mapping"})   # ignored, not a crash
+    view.apply("heartbeat", {"state": "science", "instruments": {
+        "camera": {"state": "down", "age_s": 7.0}, "telescope": {"state": "ok", "age_s": 0.2}}})
+    assert view.instruments["camera"]["state"] == "down"
+    view.apply("health", {"instrument": "telescope", "state": "down", "previous": "ok"})
+    assert view.instruments["telescope"]["state"] == "down"
+    view.render()
+    line = event_line("health", {"instrument": "camera", "state": "down", "previous": "ok",
+                                 "down_for_s": 3.0, "error": "no answer"})
+    assert line is not None and "camera ok -> DOWN for 3 s (no answer)" in line
+
+
 @pytest.mark.parametrize(("topic", "data"), [
     ("state", {}), ("frame", {"index": "x"}), ("fault", {"code": 3}), ("sequence", {}),
-    ("estimate", {"estimate": "no"}), ("whatever", {"a": 1}),
+    ("estimate", {"estimate": "no"}), ("whatever", {"a": 1}), ("health", {"state": 3}),
 ])
 def test_event_lines_take_any_data(topic: str, data: dict[str, object]) -> None:
     line = event_line(topic, data)

@@ -58,15 +58,19 @@ def _settings(**overrides: Any) -> Settings:
     return base.model_copy(update={"sequence": params})
 
 
-@pytest.fixture
-def rig() -> tuple[Engine, ToySky, Recorder]:
-    settings = _settings()
+def engine_on_toy(settings: Settings) -> tuple[Engine, ToySky, Recorder]:
+    """An engine on the toy sky's mock instruments, its events recorded."""
     model = load_model(settings.model_path)
     sky = ToySky(model=model, lod_px=settings.plate.plate().lod_px)
     rec = Recorder()
     engine = Engine(camera=sky.camera, telescope=sky.telescope, settings=settings, model=model,
                     subscribers=[rec])
     return engine, sky, rec
+
+
+@pytest.fixture
+def rig() -> tuple[Engine, ToySky, Recorder]:
+    return engine_on_toy(_settings())
 
 
 async def _finished(engine: Engine) -> None:

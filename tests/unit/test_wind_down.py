@@ -12,10 +12,9 @@ from instruments.camera import CameraLimits
 from instruments.errors import InstrumentTimeout, RemoteError
 from qacitsd import events
 from qacitsd.core.states import State
-from qacitsd.runtime.model_file import load_model
 from qacitsd.sequence import Engine, EngineError
 from qacitsd.settings import Settings, with_overrides
-from tests.unit.test_engine import FAST, Recorder
+from tests.unit.test_engine import FAST, Recorder, engine_on_toy
 from tests.unit.toy_sky import ToySky
 
 pytestmark = pytest.mark.timeout(60)
@@ -28,14 +27,8 @@ def _rig(daemon: dict[str, Any] | None = None, **params: Any
     base = Settings()
     doc = base.model_dump()
     doc["daemon"].update(daemon or {})
-    settings = Settings.model_validate(doc).model_copy(
-        update={"sequence": with_overrides(base.sequence, {**FAST, **params})})
-    model = load_model(settings.model_path)
-    sky = ToySky(model=model, lod_px=settings.plate.plate().lod_px)
-    rec = Recorder()
-    engine = Engine(camera=sky.camera, telescope=sky.telescope, settings=settings, model=model,
-                    subscribers=[rec])
-    return engine, sky, rec
+    return engine_on_toy(Settings.model_validate(doc).model_copy(
+        update={"sequence": with_overrides(base.sequence, {**FAST, **params})}))
 
 
 async def _finished(engine: Engine) -> None:
