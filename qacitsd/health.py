@@ -181,6 +181,13 @@ class HealthMonitor:
             await round_hook()
         return self.as_dict()
 
+    async def unanswered(self, *, down_timeout_s: float) -> list[str]:
+        """A round now (those known down pinged briefly): what does not answer, and why."""
+        health = await self.check(down_timeout_s=down_timeout_s)
+        return [f"{name} ({h['endpoint']}) does not answer: {h.get('error') or 'no answer'}"
+                + (f" (for {h['down_for_s']:.0f} s)" if h.get("down_for_s") else "")
+                for name, h in health.items() if not h["ok"]]
+
     async def run(self) -> None:
         """Ping forever, every interval_s (a round that took longer starts the next at once)."""
         while True:

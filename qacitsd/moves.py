@@ -12,6 +12,7 @@ that return once the sequence winds down.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import contextvars
 import math
@@ -21,7 +22,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
-from instruments.errors import InstrumentRestarted, InstrumentTimeout
+from instruments.errors import InstrumentError, InstrumentRestarted, InstrumentTimeout
 from instruments.telescope import OffsetResult, Telescope
 
 Vec2 = tuple[float, float]
@@ -35,6 +36,7 @@ KINDS = AWAY | HOME | NEUTRAL
 
 RETURN = "return"
 RECENT_MOVES = 50            # moves kept in full (a long science run makes one per frame)
+RETURN_TINY_PX = 1e-3        # a return smaller than this is not sent
 
 _label: contextvars.ContextVar[tuple[str, str]] = contextvars.ContextVar(
     "qacitsd_move_kind", default=("correction", "loop correction"))
@@ -294,14 +296,70 @@ class GuardedTelescope(Telescope):
         await self.inner.close()
 
 
+class ReturnRefused(Exception):  # noqa: N818 - a refusal, not an error of the telescope
+    """The return would pass the safety limit: not sent."""
+
+
+async def move_to(tel: GuardedTelescope, target_px: Vec2, *, limit_px: float, why: str,
+                  bound_s: float) -> tuple[Vec2, OffsetResult | None]:
+    """One `return` move from where the telescope says it is to `target_px` (each call
+    bounded by `bound_s`); the offset and the result (None: already there).  ReturnRefused
+    beyond `limit_px` on an axis; the telescope's errors and TimeoutError propagate."""
+    here = await asyncio.wait_for(tel.position(), bound_s)
+    dx, dy = target_px[0] - here[0], target_px[1] - here[1]
+    if max(abs(dx), abs(dy)) > limit_px:
+        raise ReturnRefused(f"the return ({dx:+.1f}, {dy:+.1f}) px is beyond "
+                            f"safety.max_nod_px {limit_px:g}")
+    if math.hypot(dx, dy) < RETURN_TINY_PX:
+        return (0.0, 0.0), None
+    moved = await asyncio.wait_for(tel.move(dx, dy, kind=RETURN, why=why), bound_s)
+    return (dx, dy), moved
+
+
+async def undo_excursion(tel: GuardedTelescope, outcome: str, *, leave: bool,
+                         unreachable: str | None, limit_px: float, bound_s: float
+                         ) -> dict[str, Any] | None:
+    """The star back to the anchor of the excursion the sequence left open (None: none was).
+
+    Not sent after `abort --leave`, when the telescope restarted (the nods were lost with
+    it), or when it does not answer (`unreachable` says why).  What was done, or why not, is
+    kept in the ledger (`returned`) and returned.
+    """
+    ledger = tel.ledger
+    if ledger is None or ledger.excursion is None:
+        return None
+    exc = ledger.excursion
+    why = f"undo the {exc.opened_by} ({outcome})"
+    result: dict[str, Any] = {"anchor_px": list(exc.anchor_px), "opened_by": exc.opened_by,
+                              "why": why}
+    if leave:
+        result.update(outcome="left", reason="abort --leave: the star stays where it is")
+    elif ledger.restarted or (None not in (exc.boot_id, tel.boot_id)
+                              and tel.boot_id != exc.boot_id):
+        result.update(outcome="not_returned",
+                      reason="the telescope restarted: the nods were lost with it")
+    elif unreachable is not None:
+        result.update(outcome="not_returned", reason=(
+            f"the telescope does not answer ({unreachable}): `qacits return` once it does"))
+    else:
+        try:
+            offset, moved = await move_to(tel, exc.anchor_px, limit_px=limit_px, why=why,
+                                          bound_s=bound_s)
+        except ReturnRefused as refused:
+            result.update(outcome="not_returned", reason=str(refused))
+        except (InstrumentError, TimeoutError) as failed:
+            result.update(outcome="failed", reason=f"{type(failed).__name__}: {failed}")
+        else:
+            result.update(outcome="done", offset_px=list(offset),
+                          position_px=_list(moved.position_px if moved else ledger.position_px))
+            ledger.excursion = None   # back where it began (a return of 0 px included)
+    ledger.returned = result
+    return result
+
+
 def _now_utc() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
 
 
 def _list(p: Vec2 | None) -> list[float] | None:
     return None if p is None else [p[0], p[1]]
-
-
-def distance_px(a: Vec2, b: Vec2) -> float:
-    """Euclidean distance of two positions (px)."""
-    return math.hypot(a[0] - b[0], a[1] - b[1])

@@ -26,17 +26,22 @@ from qacitsd import events, phases
 from qacitsd.core.control import CommandMatrix
 from qacitsd.core.model import QacitsModel
 from qacitsd.core.states import IllegalTransition, State, Trigger, next_state
-from qacitsd.health import ExposureRefused, HealthMonitor, WatchedCamera
-from qacitsd.moves import RETURN, GuardedTelescope, MoveLedger, MoveRefused
+from qacitsd.ending import ABORT_CAMERA_TIMEOUT_S, CameraAbort, Ending, ending_of
+from qacitsd.health import HealthMonitor, WatchedCamera
+from qacitsd.moves import (
+    RETURN,
+    GuardedTelescope,
+    MoveLedger,
+    MoveRefused,
+    ReturnRefused,
+    move_to,
+    undo_excursion,
+)
 from qacitsd.runtime.logs import bind, get_logger
 from qacitsd.settings import Settings, SettingsError, flatten, with_overrides
 
-ABORT_CAMERA_TIMEOUT_S = 10.0
 SHUTDOWN_CAMERA_WAIT_S = 2.0
 QUICK_PING_S = 0.5             # start/resume: the ping of an instrument known down
-RETURN_TINY_PX = 1e-3          # a return smaller than this is not sent
-
-Ending = tuple[str, str, tuple[str, str] | None]   # outcome, reason, (fault code, reason)
 
 
 class EngineError(Exception):
@@ -89,11 +94,11 @@ class Engine:
         self._ending: Ending | None = None      # set: the sequence is winding down
         self._leave = False                     # abort --leave: the star stays where it is
         self._abort: dict[str, Any] | None = None
-        self._camera_abort: asyncio.Task[None] | None = None
         self._fault: dict[str, Any] | None = None
         self._last_outcome: dict[str, Any] | None = None
         self._started_mono = time.monotonic()
         self._log = get_logger("qacitsd.sequence")
+        self.camera_abort = CameraAbort(camera, self._log)
 
     # ------------------------------------------------------------------ events and states
     async def emit(self, event: events.Event) -> None:
@@ -111,8 +116,8 @@ class Engine:
 
     def _can(self, trigger: Trigger) -> bool:
         try:
-            next_state(self.state, trigger, previous=self._previous or State.SCIENCE)
-        except IllegalTransition:
+            self._check(trigger)
+        except EngineError:
             return False
         return True
 
@@ -182,16 +187,12 @@ class Engine:
         """Ping both instruments now; refuse `what` at once when one does not answer.  A
         camera still busy with the last abort (sent, not answered yet) is given the time the
         abort is given: a configure before it ends would be refused as busy."""
-        pending = self._camera_abort
-        if pending is not None and not pending.done():
+        if self.camera_abort.pending:
             self._log.info("waiting_for_camera_abort", before=what)
-            await asyncio.wait([pending], timeout=ABORT_CAMERA_TIMEOUT_S)
+            await self.camera_abort.wait(ABORT_CAMERA_TIMEOUT_S)
         # a fresh round of pings says whether both answer now; one known down is given
         # a short ping only (it may just have come back): the refusal comes at once
-        health = await self.health.check(down_timeout_s=QUICK_PING_S)
-        down = [f"{name} ({h['endpoint']}) does not answer: {h.get('error') or 'no answer'}"
-                + (f" (for {h['down_for_s']:.0f} s)" if h.get("down_for_s") else "")
-                for name, h in health.items() if not h["ok"]]
+        down = await self.health.unanswered(down_timeout_s=QUICK_PING_S)
         if down:
             raise EngineError("instrument", f"not {what}: {'; '.join(down)}")
 
@@ -289,7 +290,7 @@ class Engine:
             self._leave = self._leave or leave
             if self._ending is None:   # not already winding down (a fault, SIGTERM)
                 self._ending = ("aborted", reason, None)
-                self._start_camera_abort()
+                self.camera_abort.send()
                 self._cancel_work()
             return {"state": self.state.value, "away": away,
                     "star": ("left where it is" if leave else
@@ -335,26 +336,21 @@ class Engine:
                      f"{ledger.sequence_id}: the positions it held are lost; point by hand")
         if ledger.restarted:
             raise EngineError("instrument", restarted)
+        target, what = ledger.return_target()
         try:
-            here = await self.telescope.position()
+            (dx, dy), result = await move_to(self.telescope, target,
+                                             limit_px=self.settings.safety.max_nod_px,
+                                             why=f"qacits return: to {what}",
+                                             bound_s=self.settings.daemon.shutdown_s)
         except InstrumentRestarted:
             raise EngineError("instrument", restarted) from None
-        except InstrumentError as exc:
-            raise EngineError("instrument", f"telescope position unknown: {exc}") from exc
-        target, what = ledger.return_target()
-        dx, dy = target[0] - here[0], target[1] - here[1]
-        limit = self.settings.safety.max_nod_px
-        if max(abs(dx), abs(dy)) > limit:
-            raise EngineError("offset_refused", (
-                f"the return to {what} ({dx:+.1f}, {dy:+.1f}) px is beyond safety.max_nod_px "
-                f"{limit:g}"))
-        try:
-            result = await self.telescope.move(dx, dy, kind=RETURN,
-                                               why=f"qacits return: to {what}")
-        except InstrumentError as exc:
-            raise EngineError("instrument", str(exc)) from exc
+        except ReturnRefused as exc:
+            raise EngineError("offset_refused", f"to {what}: {exc}") from None
+        except (InstrumentError, TimeoutError) as exc:
+            raise EngineError("instrument", f"{type(exc).__name__}: {exc}") from exc
+        position = result.position_px if result is not None else target
         data = {"why": f"return to {what}", "kind": RETURN, "offset_px": [dx, dy],
-                "target_px": list(target), "position_px": list(result.position_px),
+                "target_px": list(target), "position_px": list(position),
                 "target": what, "sequence_id": ledger.sequence_id}
         ledger.returned = {"outcome": "done", "by": "qacits return", **data}
         self._log.warning("star_returned", **data)
@@ -415,30 +411,17 @@ class Engine:
         run = self._run
         assert run is not None
         bind(sequence_id=run.sequence_id, kind=self._kind)
-        ending: Ending = ("completed", "", None)
+        error: BaseException | None = None
         try:
             await work
-        except asyncio.CancelledError:
+        except asyncio.CancelledError as exc:
             if not work.cancelled():   # this task itself is being cancelled: go with it
                 raise
-            ending = self._ending or ("aborted", "cancelled", None)
-        except phases.StopRequested:
-            ending = self._ending or ("stopped", "operator", None)
-        except (MoveRefused, ExposureRefused) as exc:
-            ending = self._ending or (("stopped", "operator", None) if self._stop else
-                                      ("aborted", str(exc), None))
-        except phases.PhaseFault as exc:
-            ending = self._ending or ("fault", exc.reason, (exc.code, exc.reason))
-        except InstrumentError as exc:
-            reason = str(exc)
-            ending = self._ending or ("fault", reason, (_instrument_code(exc), reason))
-        except Exception as exc:   # the archive (disk full) or a bug: stop moving, tell
-            code = getattr(exc, "code", None) or type(exc).__name__
-            self._log.exception("sequence_failed", error=str(exc))
-            reason = f"{type(exc).__name__}: {exc}"
-            ending = self._ending or ("fault", reason, (str(code), reason))
-        else:
-            ending = self._ending or ending
+            error = exc
+        except Exception as exc:
+            error = exc
+        # a cause found outside the work (an abort, a lost instrument) is what ended it
+        ending = self._ending or ending_of(error, stopping=self._stop, log=self._log)
         await self._wind_down(run, ending)
 
     async def _body(self, kind: str, *, resumed: bool) -> None:
@@ -517,7 +500,8 @@ class Engine:
             else:
                 await self._end(outcome, reason)
         finally:
-            self._ending = None
+            if self._ending is ending:   # not a next sequence's (started as this one ended)
+                self._ending = None
 
     async def _declare_fault(self, code: str, reason: str) -> None:
         """Corrections have stopped (the task ends now); the operator is told."""
@@ -528,71 +512,22 @@ class Engine:
 
     async def _bring_back(self, outcome: str) -> None:
         """The star back to where it was before the nods of an excursion left open."""
-        ledger = self.telescope.ledger
-        if ledger is None or ledger.excursion is None:
+        down = self.health.state("telescope") == "down"
+        result = await undo_excursion(
+            self.telescope, outcome, leave=self._leave,
+            unreachable=(self.health.instrument_dict("telescope").get("error") or "no answer")
+            if down else None,
+            limit_px=self.settings.safety.max_nod_px, bound_s=self.settings.daemon.shutdown_s)
+        if result is None:
             return
-        exc = ledger.excursion
-        what = f"undo the {exc.opened_by} ({outcome})"
-        result: dict[str, Any] = {"anchor_px": list(exc.anchor_px), "opened_by": exc.opened_by,
-                                  "why": what}
-        if self._leave:
-            result.update(outcome="left", reason="abort --leave: the star stays where it is")
-        elif ledger.restarted or (exc.boot_id is not None
-                                  and self.telescope.boot_id not in (None, exc.boot_id)):
-            result.update(outcome="not_returned",
-                          reason="the telescope restarted: the nods were lost with it")
-        elif self.health.state("telescope") == "down":
-            tel = self.health.instrument_dict("telescope")
-            result.update(outcome="not_returned", reason=(
-                f"the telescope does not answer ({tel.get('error') or 'no answer'}): "
-                "`qacits return` once it does"))
-        else:
-            result.update(await self._send_return(exc.anchor_px, what))
-            if result["outcome"] == "done":
-                ledger.excursion = None   # back where it began (a return of 0 px included)
-        ledger.returned = result
-        log = self._log.warning if result["outcome"] == "done" else self._log.error
-        log("star_returned" if result["outcome"] == "done" else "star_not_returned", **result)
+        done = result["outcome"] == "done"
+        (self._log.warning if done else self._log.error)(
+            "star_returned" if done else "star_not_returned", **result)
+        ledger = self.telescope.ledger
         await self._emit_quietly(events.Event(events.OFFSET, {
-            "sequence_id": ledger.sequence_id, "kind": RETURN, "return": result,
-            "why": what, "offset_px": result.get("offset_px"),
+            "sequence_id": ledger.sequence_id if ledger else None, "kind": RETURN,
+            "return": result, "why": result["why"], "offset_px": result.get("offset_px"),
             "position_px": result.get("position_px")}))
-
-    async def _send_return(self, anchor: tuple[float, float], why: str) -> dict[str, Any]:
-        """One move from wherever the telescope is now to `anchor` (bounded in time)."""
-        bound_s = self.settings.daemon.shutdown_s
-        try:
-            here = await asyncio.wait_for(self.telescope.position(), bound_s)
-            dx, dy = anchor[0] - here[0], anchor[1] - here[1]
-            limit = self.settings.safety.max_nod_px
-            if max(abs(dx), abs(dy)) > limit:
-                return {"outcome": "not_returned", "offset_px": [dx, dy], "reason": (
-                    f"the return ({dx:+.1f}, {dy:+.1f}) px is beyond safety.max_nod_px "
-                    f"{limit:g}")}
-            if math.hypot(dx, dy) < RETURN_TINY_PX:
-                return {"outcome": "done", "offset_px": [0.0, 0.0], "position_px": list(here)}
-            moved = await asyncio.wait_for(
-                self.telescope.move(dx, dy, kind=RETURN, why=why), bound_s)
-        except (InstrumentError, TimeoutError) as exc:
-            return {"outcome": "failed", "reason": f"{type(exc).__name__}: {exc}"}
-        return {"outcome": "done", "offset_px": [dx, dy], "position_px": list(moved.position_px)}
-
-    def _start_camera_abort(self) -> None:
-        if self._camera_abort is None or self._camera_abort.done():
-            self._camera_abort = asyncio.create_task(self._abort_camera(),
-                                                     name="qacitsd-camera-abort")
-
-    async def _abort_camera(self) -> None:
-        """The camera abort, bounded; its answer (however late) is only logged."""
-        t0 = time.monotonic()
-        try:
-            await asyncio.wait_for(self.raw_camera.abort(), ABORT_CAMERA_TIMEOUT_S)
-        except Exception as exc:
-            self._log.error("camera_abort_failed", error=f"{type(exc).__name__}: {exc}",
-                            after_s=round(time.monotonic() - t0, 3))
-        else:
-            self._log.info("camera_abort_answered", after_s=round(time.monotonic() - t0, 3),
-                           sequence_running=self._running())
 
     async def _end(self, outcome: str, reason: str) -> None:
         run = self._run
@@ -633,7 +568,7 @@ class Engine:
     def _fail_work(self, code: str, reason: str) -> None:
         """A fault found outside the work (the health pings): the work is cancelled now."""
         self._ending = ("fault", reason, (code, reason))
-        self._start_camera_abort()
+        self.camera_abort.send()
         self._cancel_work()
 
     async def _health_round(self) -> None:
@@ -694,7 +629,7 @@ class Engine:
                     await self._trigger(Trigger.ABORT, reason,
                                         extra={"operator": "qacitsd", "host": self._abort["host"]})
                 self._ending = ("aborted", reason, None)
-                self._start_camera_abort()
+                self.camera_abort.send()
                 self._cancel_work()
             bound_s = self.settings.daemon.shutdown_s
             done, _ = await asyncio.wait([task], timeout=bound_s)
@@ -705,16 +640,5 @@ class Engine:
                 await asyncio.wait([task], timeout=1.0)
         elif self.state is State.FAULT:
             await self.abort(reason, operator="qacitsd", host=socket.gethostname())
-        aborting = self._camera_abort
-        if aborting is not None and not aborting.done():
-            # it was sent at once; its answer is only logged, so a dead camera costs little
-            await asyncio.wait([aborting], timeout=SHUTDOWN_CAMERA_WAIT_S)
-
-
-def _instrument_code(exc: InstrumentError) -> str:
-    name = type(exc).__name__
-    return {"InstrumentTimeout": "instrument_timeout",
-            "OffsetOutcomeUnknown": "offset_outcome_unknown",
-            "InstrumentRestarted": "instrument_restarted",
-            "RemoteError": "instrument_error",
-            "InstrumentAborted": "instrument_aborted"}.get(name, "instrument_error")
+        # it was sent at once; its answer is only logged, so a dead camera costs little
+        await self.camera_abort.wait(SHUTDOWN_CAMERA_WAIT_S)

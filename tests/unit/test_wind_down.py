@@ -55,10 +55,11 @@ async def test_abort_with_a_slow_camera_is_answered_before_the_camera_and_moves_
     assert reply["state"] == "aborting"
     await _finished(engine)                       # the task did not wait for the camera
     assert engine.state is State.IDLE
-    assert engine._camera_abort is not None and not engine._camera_abort.done()
+    assert engine.camera_abort.pending            # the camera has not answered yet
     assert len(sky.telescope.offsets) == n_offsets   # nothing moved after the abort
     assert rec.of(events.SEQUENCE)[-1]["outcome"] == "aborted"
-    engine._camera_abort.cancel()
+    assert engine.camera_abort.task is not None
+    engine.camera_abort.task.cancel()
 
 
 async def test_abort_mid_sky_nod_brings_the_star_back_and_sends_nothing_else() -> None:
