@@ -208,7 +208,10 @@ class RequestServer:
         entry = self._memory.get(request_id)
         if entry is None or entry.task is None or entry.task.done():
             return False
-        entry.task.cancel()
+        # after the task's first step, which is queued already: a task cancelled before it
+        # ever ran would end without the cancellation reaching the handler it drives, and
+        # that handler would hang for ever (its finally never run, no reply sent)
+        asyncio.get_running_loop().call_soon(entry.task.cancel)
         return True
 
     async def serve(self) -> None:

@@ -559,8 +559,10 @@ async def psf_upkeep(run: Run) -> None:
     F_psf), and F_psf measured again once science.psf_refresh_min of sky time has passed."""
     await _follow_transparency(run)
     minutes = run.params.science.psf_refresh_min
-    if minutes <= 0 or run.calibration is None or run.psf_measured_s is None:
+    if minutes <= 0 or run.calibration is None:
         return
+    if run.psf_measured_s is None:   # a reused calibration: the schedule starts now
+        run.psf_measured_s = run.last_frame_s
     if run.last_frame_s - run.psf_measured_s >= 60.0 * minutes:
         await refresh_psf(run)
 

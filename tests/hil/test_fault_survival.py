@@ -168,8 +168,9 @@ async def test_the_simulator_killed_and_restarted_mid_sequence(rig_factory, tmp_
                     break
         sim.kill()
         status = await rig.wait_state({"fault"}, timeout_s=120.0)
+        # whichever sees it first: the driver's timeouts, or the health pings (lost)
         assert status["fault"]["code"] in ("camera_timeout", "instrument_timeout",
-                                           "offset_outcome_unknown")
+                                           "offset_outcome_unknown", "instrument_lost")
         assert (await rig.client.request("ping"))["server"] == "qacitsd"   # still up
         again = launch.start("qacits-sim", launch.sim_argv(
             scenario="keck-oct2015", profile="fast",

@@ -121,9 +121,11 @@ class Harness:
         self.endpoint = endpoint
         self.release = asyncio.Event()
         self.calls: list[str] = []
+        self.ended: list[str] = []
         handlers = {
             "echo": self.echo,
             "slow": Command(self.slow, eta_s=lambda r: 0.0),
+            "cancel_slow": self.cancel_slow,
             "sleepy": Command(self.sleepy, eta_s=lambda r: 0.5),
             "fail": self.fail,
             "bad_arg": self.bad_arg,
@@ -140,8 +142,16 @@ class Harness:
 
     async def slow(self, req: ServerRequest) -> Any:
         self.calls.append(req.id)
-        await self.release.wait()
+        try:
+            await self.release.wait()
+        finally:
+            self.ended.append(req.id)
         return {"done": True}
+
+    async def cancel_slow(self, req: ServerRequest) -> Any:
+        # no await: it runs whole in the server's receive callback, like the simulator's abort
+        server = self.server
+        return {"cancelled": [r for r in server.in_progress("slow") if server.cancel(r)]}
 
     async def sleepy(self, req: ServerRequest) -> Any:
         await asyncio.sleep(0)   # suspends once: the handler gets a task and an ack goes first
@@ -353,6 +363,26 @@ async def test_cancel_running_request_replies_aborted(harness: Harness,
         await asyncio.wait_for(task, EVENT_TIMEOUT_S)
     assert err.value.code == wire.ABORTED
     client.close()
+
+
+async def test_a_cancel_that_comes_before_the_handler_s_task_has_run_still_reaches_it(
+        harness: Harness) -> None:
+    # both requests in one batch: the cancel's handler runs before the slow one's task has
+    # taken its first step (the simulator's abort after a freeze); the slow handler must
+    # still end (its finally) and answer `aborted`, not hang for ever
+    sock = harness.raw()
+    slow_id, slow = wire.encode_request("slow")
+    cancel_id, cancel = wire.encode_request("cancel_slow")
+    await sock.send_multipart(slow)
+    await sock.send_multipart(cancel)
+    replies = {}
+    while len(replies) < 2:
+        msg = await recv_reply(sock)
+        replies[msg.id] = msg
+    assert replies[cancel_id].ok and replies[cancel_id].result["cancelled"] == [slow_id]
+    assert not replies[slow_id].ok and replies[slow_id].error.code == wire.ABORTED
+    assert harness.ended == [slow_id]
+    sock.close()
 
 
 async def test_timeout_names_driver_endpoint_command_and_rebuilds(ctx: zmq.asyncio.Context
