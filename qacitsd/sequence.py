@@ -185,16 +185,16 @@ class Engine:
 
     async def _instruments_answer(self, what: str) -> None:
         """Ping both instruments now; refuse `what` at once when one does not answer.  A
-        camera still busy with the last abort (sent, not answered yet) is given the time the
-        abort is given: a configure before it ends would be refused as busy."""
-        if self.camera_abort.pending:
-            self._log.info("waiting_for_camera_abort", before=what)
-            await self.camera_abort.wait(ABORT_CAMERA_TIMEOUT_S)
+        camera that answers but is still busy with the last abort (sent, not answered yet)
+        is given the time the abort is given: a configure before it ends would be refused."""
         # a fresh round of pings says whether both answer now; one known down is given
         # a short ping only (it may just have come back): the refusal comes at once
         down = await self.health.unanswered(down_timeout_s=QUICK_PING_S)
         if down:
             raise EngineError("instrument", f"not {what}: {'; '.join(down)}")
+        if self.camera_abort.pending:
+            self._log.info("waiting_for_camera_abort", before=what)
+            await self.camera_abort.wait(ABORT_CAMERA_TIMEOUT_S)
 
     async def _begin(self, kind: str, trigger: Trigger,
                      overrides: Mapping[str, Any] | None) -> dict[str, Any]:

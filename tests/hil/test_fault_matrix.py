@@ -6,7 +6,7 @@
 | PSF saturated      | fault, star back       | –                     | –                     |
 | camera timeout     | fault, star back       | fault, nothing moves  | fault, nothing moves  |
 | telescope refusal  | fault, star back       | the loop holds        | the loop holds        |
-| sim killed         | fault, not sent to the restarted telescope (here); in science: test_health |
+| sim killed         | test_health: fault, not sent to the restarted telescope; in science: fault |
 | abort              | test_abort: star back  | nothing moves         | nothing moves         |
 | SIGTERM            | exit 0, star back      | exit 0, nothing moves | exit 0, nothing moves |
 
@@ -31,7 +31,6 @@ import pytest
 
 from qacitsd import launch
 from qacitsd.archive import verify_archive
-from qacitsd.client import DaemonError
 from tests.hil.conftest import Rig, SimView, daemon_config, module_processes, near_px, report
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
@@ -199,50 +198,3 @@ async def test_sigterm_winds_down_exits_0_and_leaves_a_whole_archive(
     assert '"event": "stopped"' in log
     report(capsys, f"SIGTERM in {phase}: exit 0 after {exit_s:.2f} s; {moves2 - moves1} "
                    f"move(s) after the signal; {moves1 - moves0 + moves2 - moves1} in all")
-
-
-# ------------------------------------------------------------------------------ sim killed
-
-
-async def test_sim_killed_in_calibration_nothing_is_sent_to_the_restarted_telescope(
-        rig_factory, tmp_path: Path, capsys) -> None:
-    sim, daemon = rig_factory(config=CONFIG)
-    rig = Rig.connect(sim, daemon, tmp_path)
-    again: launch.Process | None = None
-    try:
-        view = SimView(rig)
-        before = await view.exposing()
-        await rig.control.request("inject", {"stall_expose_s": 60.0})
-        await rig.client.request("start", {"params": {}})
-        await view.until_exposing_other_than(before)   # the star at the sky nod
-        view.close()
-        t0 = time.monotonic()
-        sim.kill()
-        status = await rig.wait_state({"fault"}, timeout_s=60.0)
-        fault_s = time.monotonic() - t0
-        returned = status["moves"]["returned"]
-        assert returned["outcome"] == "not_returned" and "does not answer" in returned["reason"]
-        again = launch.start("qacits-sim", launch.sim_argv(
-            scenario="keck-oct2015", profile="fast",
-            endpoints={k: sim.ready[k] for k in ("camera", "telescope", "control")}),
-            tmp_path / "sim-again.log")
-        # the daemon's pings see the new boot: the star's way back is lost with the old one
-        while not (await rig.client.request("status"))["moves"]["restarted"]:
-            async with rig.client.subscribe(["health"]) as sub:
-                await sub.next(timeout_s=5.0)
-        with pytest.raises(DaemonError, match="restarted") as err:
-            await rig.client.request("return")
-        assert err.value.code == "instrument"
-        await rig.client.request("abort", {"reason": "simulator restarted"})
-        fresh = Rig.connect(again, daemon, tmp_path)
-        try:
-            truth = await fresh.truth()
-        finally:
-            fresh.close()
-        assert truth["offsets_commanded_px"] == [0.0, 0.0]   # nothing reached the new one
-    finally:
-        rig.close()
-        if again is not None:
-            again.stop()
-    report(capsys, f"sim killed at the sky nod: fault after {fault_s:.1f} s wall; the star was "
-                   "not sent back to a telescope that restarted (truth: no offset on it)")

@@ -1,8 +1,11 @@
-"""Instrument health against real processes: a simulator frozen (SIGSTOP), then killed (kill -9).
+"""Instrument health against real processes: a simulator frozen (SIGSTOP) during science, then
+killed (kill -9) at the sky nod and started again.
 
 The case prints how soon the daemon saw each, in wall time and against the frame's expected
 sky time: `down` in status within a ping or two, a fault within the margin (seconds, not
-minutes), and a `start` refused at once while the instruments are gone.
+minutes), a `start` refused at once while the instruments are gone; and, from the restarted
+simulator's truth, that the star's way back from the nod was not sent to a telescope that
+has forgotten it (the fault matrix's "sim killed" row).
 """
 
 from __future__ import annotations
@@ -13,8 +16,9 @@ from typing import Any
 
 import pytest
 
+from qacitsd import launch
 from qacitsd.client import DaemonError
-from tests.hil.conftest import Rig, report, until_event
+from tests.hil.conftest import Rig, SimView, report, until_event
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -32,6 +36,7 @@ async def test_a_frozen_then_killed_simulator_is_down_in_seconds_and_faults_the_
         rig_factory, tmp_path, capsys) -> None:
     sim, daemon = rig_factory(config=HEALTH)
     rig = Rig.connect(sim, daemon, tmp_path)
+    again: launch.Process | None = None
     try:
         status = await rig.client.request("status")
         assert _states(status) == {"camera": "ok", "telescope": "ok"}
@@ -41,7 +46,7 @@ async def test_a_frozen_then_killed_simulator_is_down_in_seconds_and_faults_the_
         camera = (await rig.client.request("status"))["instruments"]["camera"]
         expected_s = float((camera.get("exposure") or {}).get("expected_s") or 46.0)
 
-        # SIGSTOP: the process is there and its ports are open, but nothing answers
+        # SIGSTOP during science: the process is there, its ports open, nothing answers
         t0 = time.monotonic()
         sim.proc.send_signal(signal.SIGSTOP)
         try:
@@ -58,11 +63,14 @@ async def test_a_frozen_then_killed_simulator_is_down_in_seconds_and_faults_the_
         # the issue's bound: within the frame's expected time plus the margin
         assert frozen_fault_s < expected_s + MARGIN_S
         await until_event(rig, ["health"], lambda t, d: d["instrument"] == "camera"
-                     and d["state"] == "ok")
-        await rig.client.request("resume")
-        await until_event(rig, ["frame"], lambda t, d: d.get("kind") == "science")
+                          and d["state"] == "ok")
+        await rig.client.request("abort", {"reason": "frozen simulator"})
 
-        # kill -9 during science
+        # kill -9 with the star at the sky nod (its first sky frame stalled)
+        view = SimView(rig)
+        await rig.client.request("start", {"params": {}})
+        await view.stall_next_exposure()
+        view.close()
         t1 = time.monotonic()
         sim.kill()
         await until_event(rig, ["health"], lambda t, d: d["state"] == "down")
@@ -76,6 +84,9 @@ async def test_a_frozen_then_killed_simulator_is_down_in_seconds_and_faults_the_
         for name, health in status["instruments"].items():
             assert health["state"] == "down" and not health["ok"], (name, health)
             assert "no answer" in health["error"]
+        returned = status["moves"]["returned"]
+        assert returned["outcome"] == "not_returned" and "does not answer" in returned["reason"]
+        assert status["moves"]["away"]["opened_by"] == "sky_nod"
         await rig.client.request("abort", {"reason": "the simulator is gone"})
 
         # idle, the instruments gone: start is refused at once, and says why
@@ -83,12 +94,31 @@ async def test_a_frozen_then_killed_simulator_is_down_in_seconds_and_faults_the_
         with pytest.raises(DaemonError) as err:
             await rig.client.request("start", {"params": {}})
         refused_s = time.monotonic() - t2
-        assert err.value.code == "instrument" and "camera" in err.value.message
-        assert "does not answer" in err.value.message
+        assert err.value.code == "instrument" and "does not answer" in err.value.message
         assert (await rig.client.request("status"))["state"] == "idle"
+
+        # the simulator again, on the same ports: its telescope has forgotten the nod, so the
+        # star's way back is not sent to it, and `return` is refused
+        again = launch.start("qacits-sim", launch.sim_argv(
+            scenario="keck-oct2015", profile="fast",
+            endpoints={k: sim.ready[k] for k in ("camera", "telescope", "control")}),
+            tmp_path / "sim-again.log")
+        await until_event(rig, ["health"], lambda t, d: d["instrument"] == "telescope"
+                          and d["restarted"])
+        with pytest.raises(DaemonError, match="restarted") as err:
+            await rig.client.request("return")
+        assert err.value.code == "instrument"
+        fresh = Rig.connect(again, daemon, tmp_path)
+        try:
+            assert (await fresh.truth())["offsets_commanded_px"] == [0.0, 0.0]
+        finally:
+            fresh.close()
     finally:
         rig.close()
+        if again is not None:
+            again.stop()
     report(capsys, f"science frame of {expected_s:.0f} s sky, margin {MARGIN_S:g} s: SIGSTOP "
                    f"-> down after {frozen_down_s:.1f} s, fault after {frozen_fault_s:.1f} s "
-                   f"wall; kill -9 -> down after {killed_down_s:.1f} s, fault after "
-                   f"{killed_fault_s:.1f} s wall; start refused after {refused_s * 1e3:.0f} ms")
+                   f"wall; kill -9 at the sky nod -> down after {killed_down_s:.1f} s, fault "
+                   f"after {killed_fault_s:.1f} s wall, the nod not undone onto the restarted "
+                   f"telescope; start refused after {refused_s * 1e3:.0f} ms")
