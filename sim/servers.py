@@ -544,7 +544,8 @@ class Observatory:
     async def inject(self, req: ServerRequest) -> dict[str, Any]:
         """Arm faults: stall the next exposure (after its read-out, on the event loop, or in
         its render, holding the render lock as a very long render does), lose the next final
-        reply(ies) of a command."""
+        reply(ies) of a command, slow the next aborts or offsets (in wall time), refuse
+        offsets, spoil frames, move the Lyot stop or the star."""
         a = _parse(InjectArgs, req)
         if a.drop_reply is not None:
             known = self.servers[a.drop_reply.server].commands
