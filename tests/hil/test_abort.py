@@ -48,44 +48,6 @@ def sim(rig: Rig) -> Iterator[SimView]:
     s.close()
 
 
-# ------------------------------------------------------------------------------ a slow camera
-
-
-@pytest.mark.parametrize("camera_abort_s", [1.0, 10.0])
-async def test_abort_is_answered_before_a_slow_camera_answers_it(rig: Rig, sim: SimView, capsys,
-                                                                  camera_abort_s: float) -> None:
-    async with rig.client.subscribe(["frame", "state"]) as sub:
-        await rig.client.request("start", {"params": {"science.frames": 0}})
-        while True:
-            got = await sub.next(timeout_s=60.0)
-            assert got is not None
-            if got[1].get("kind") == "science":
-                break
-        stalled = await sim.stall_next_exposure({"abort_delay_s": camera_abort_s})
-        moves = await sim.moves()
-        t0 = time.monotonic()
-        reply = await rig.client.request("abort", {"reason": f"slow camera {camera_abort_s:g}"})
-        reply_s = time.monotonic() - t0
-        # the camera has not acted on the abort yet: the daemon did not wait for it
-        assert stalled in await sim.exposing()
-        assert reply["state"] in ("aborting", "idle")
-        while (await rig.client.request("status"))["state"] != "idle":
-            await sub.next(timeout_s=5.0)
-        idle_s = time.monotonic() - t0
-        if camera_abort_s >= 10.0:
-            assert stalled in await sim.exposing()   # idle before the camera answered
-    await sim.until_idle_camera()
-    camera_s = time.monotonic() - t0
-    assert await sim.moves() == moves             # no move after the abort (none was needed)
-    status = await rig.client.request("status")
-    last = status["last_outcome"]
-    assert last["outcome"] == "aborted" and last["reason"] == f"slow camera {camera_abort_s:g}"
-    assert last["abort"]["operator"] == "hil-test" and last["abort"]["host"] == "localhost"
-    report(capsys, f"camera answering abort after {camera_abort_s:g} s: reply after "
-                    f"{reply_s * 1e3:.0f} ms, idle after {idle_s * 1e3:.0f} ms, the camera "
-                    f"done after {camera_s:.1f} s")
-
-
 # ------------------------------------------------------------------------------ the sky nod
 
 
@@ -186,3 +148,44 @@ async def test_abort_leave_then_qacits_return_from_the_command_line(rig: Rig, si
     assert "returned to the position before the sequence's first move" in done.stdout
     assert near_px(await sim.actual_px(), start_px)
     assert await sim.moves() == moves + 2
+    # `return` took control for a lease: hand it back for the module's next tests
+    done = await asyncio.to_thread(_qacits, rig, "unlock", env=env)
+    assert done.returncode == 0, done.stderr
+
+
+# ------------------------------------------------------------------------------ a slow camera
+# (last in the module: the 10 s camera is still answering its abort when the module ends)
+
+
+@pytest.mark.parametrize("camera_abort_s", [1.0, 10.0])
+async def test_abort_is_answered_before_a_slow_camera_answers_it(rig: Rig, sim: SimView, capsys,
+                                                                  camera_abort_s: float) -> None:
+    async with rig.client.subscribe(["frame", "state"]) as sub:
+        await rig.client.request("start", {"params": {"science.frames": 0}})
+        while True:
+            got = await sub.next(timeout_s=60.0)
+            assert got is not None
+            if got[1].get("kind") == "science":
+                break
+        stalled = await sim.stall_next_exposure({"abort_delay_s": camera_abort_s})
+        moves = await sim.moves()
+        t0 = time.monotonic()
+        reply = await rig.client.request("abort", {"reason": f"slow camera {camera_abort_s:g}"})
+        reply_s = time.monotonic() - t0
+        # the camera has not acted on the abort yet: the daemon did not wait for it
+        assert stalled in await sim.exposing()
+        assert reply["state"] in ("aborting", "idle")
+        while (await rig.client.request("status"))["state"] != "idle":
+            await sub.next(timeout_s=5.0)
+        idle_s = time.monotonic() - t0
+        if camera_abort_s >= 10.0:
+            assert stalled in await sim.exposing()   # idle before the camera answered
+    assert await sim.moves() == moves             # no move after the abort (none was needed)
+    status = await rig.client.request("status")
+    last = status["last_outcome"]
+    assert last["outcome"] == "aborted" and last["reason"] == f"slow camera {camera_abort_s:g}"
+    assert last["abort"]["operator"] == "hil-test" and last["abort"]["host"] == "localhost"
+    report(capsys, f"camera answering abort after {camera_abort_s:g} s: reply after "
+                   f"{reply_s * 1e3:.0f} ms, idle after {idle_s * 1e3:.0f} ms")
+    if camera_abort_s < 10.0:   # the last test of the module leaves the camera to it
+        await sim.until_idle_camera()

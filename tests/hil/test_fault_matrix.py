@@ -4,7 +4,7 @@
 |--------------------|------------------------|-----------------------|-----------------------|
 | glow refused       | fault, star back       | –                     | –                     |
 | PSF saturated      | fault, star back       | –                     | –                     |
-| camera timeout     | fault, star back       | fault, nothing moves  | fault, nothing moves  |
+| camera timeout     | fault, star back       | fault, nothing moves  | test_fault_survival   |
 | telescope refusal  | fault, star back       | the loop holds        | the loop holds        |
 | sim killed         | test_health: fault, not sent to the restarted telescope; in science: fault |
 | abort              | test_abort: star back  | nothing moves         | nothing moves         |
@@ -105,8 +105,6 @@ CASES = [
     ("optimization", "camera timeout", {}, OPTIMIZING, STALL_TWICE, "camera_timeout", "stays"),
     ("optimization", "telescope refusal", {"science.frames": 2}, OPTIMIZING,
      {"reject_offsets": 2}, None, "centred"),
-    ("science", "camera timeout", {"science.frames": 0}, SCIENCE, STALL_TWICE,
-     "camera_timeout", "stays"),
     ("science", "telescope refusal", {"science.frames": 3, "science.deadband_lod": 0.0},
      SCIENCE, {"reject_offsets": 2}, None, "centred"),
 ]
