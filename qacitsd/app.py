@@ -10,7 +10,7 @@ import signal
 import sys
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zmq.asyncio
 
@@ -31,6 +31,9 @@ from qacitsd.settings import InstrumentSection, Settings, load_settings
 
 # Threads (FITS writes, fits, estimates) hold the GIL in bursts; the default 5 ms switch
 # interval would let one burst delay a `status` reply by that much.
+if TYPE_CHECKING:
+    from qacitsd.sequence import Engine
+
 SWITCH_INTERVAL_S = 0.0005
 
 
@@ -214,7 +217,7 @@ async def run(settings: Settings) -> int:
     return code
 
 
-async def _pinger(engine: Any) -> None:
+async def _pinger(engine: Engine) -> None:
     """The instrument health pings, for the daemon's life; a bug in them is logged, not fatal
     (status then shows the instruments' answers growing old, never `ok` for ever)."""
     log = get_logger("qacitsd.app")
