@@ -137,10 +137,11 @@ class HealthMonitor:
         self.answered(rec.name)
         rec.last_ping_ok = True
         rec.rtt_s = self.clock() - t0
-        if restarted or (boot_id is not None and rec.boot_id is not None
-                         and boot_id != rec.boot_id):
-            rec.boot_changes += 1
-        if boot_id is not None:
+        # a restart is a new boot id, counted once: two pings at once may both see it (one
+        # as the driver's InstrumentRestarted, the other as a plain answer), in either order
+        if boot_id is not None and boot_id != rec.boot_id:
+            if rec.boot_id is not None or restarted:
+                rec.boot_changes += 1
             rec.boot_id = boot_id
 
     def _failed(self, rec: InstrumentHealth, t0: float, error: str) -> None:

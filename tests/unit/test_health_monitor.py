@@ -88,9 +88,10 @@ async def test_any_answered_call_counts_and_an_error_reply_is_down() -> None:
 
 
 async def test_a_restart_is_reported_once_even_by_two_rounds_at_once() -> None:
-    clock, tel = Clock(), Fake("boot-2")
+    clock, tel = Clock(), Fake("boot-1")
     mon = _monitor(clock, telescope=tel)
     await mon.check()
+    tel.boot = "boot-2"
     seen: list[dict[str, Any]] = []
 
     async def hook(name: str, info: dict[str, Any]) -> None:
@@ -104,6 +105,17 @@ async def test_a_restart_is_reported_once_even_by_two_rounds_at_once() -> None:
     tel.gate.set()
     await asyncio.gather(*rounds)
     assert [i["restarted"] for i in seen] == [True]
+    assert mon.as_dict()["telescope"]["restarts"] == 1
+
+
+async def test_a_restart_seen_as_a_new_boot_id_and_as_restarted_counts_once() -> None:
+    clock, tel = Clock(), Fake("boot-1")
+    mon = _monitor(clock, telescope=tel)
+    await mon.check()
+    tel.boot = "boot-2"            # one ping answers plainly with the new boot id …
+    await mon.check()
+    tel.mode = "restarted"         # … and the other, in flight with it, as InstrumentRestarted
+    await mon.check()
     assert mon.as_dict()["telescope"]["restarts"] == 1
 
 
