@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import contextvars
 import math
 import types
@@ -226,7 +225,10 @@ class RequestServer:
         entry = self._memory.get(request_id)
         if entry is None or entry.task is None or entry.task.done():
             return False
-        entry.task.cancel()
+        # after the task's first step, which is queued already: a task cancelled before it
+        # ever ran would end without the cancellation reaching the handler it drives, and
+        # that handler would hang for ever (its finally never run, no reply sent)
+        asyncio.get_running_loop().call_soon(entry.task.cancel)
         return True
 
     async def serve(self) -> None:
@@ -373,9 +375,12 @@ class RequestServer:
             self.log.warning("send_failed", error=str(exc), rate_limit=True)
         except Exception as exc:  # a bug (or input we did not foresee) must not go unanswered
             self.log.exception("dispatch_failed", rate_limit=True)
-            with contextlib.suppress(Exception):
+            try:
                 self._error(envelope, None, INTERNAL,
                             f"the server could not handle this message ({type(exc).__name__})")
+            except Exception as reply_exc:   # the client then times out: say why here
+                self.log.error("dispatch_error_reply_failed",
+                               error=f"{type(reply_exc).__name__}: {reply_exc}")
 
     def _conflict(self, envelope: list[bytes], req: RequestHeader, digest: bytes,
                   known: tuple[str, bytes]) -> bool:
@@ -420,8 +425,11 @@ class RequestServer:
                              token=req.token, user_id=user_id)
         eta = None
         if command.eta_s is not None:
-            with contextlib.suppress(Exception):
+            try:
                 eta = _finite_eta(command.eta_s(sreq))
+            except Exception as exc:   # a guess only: the ack goes without one
+                self.log.error("eta_failed", request_id=req.id, command=req.command,
+                               error=f"{type(exc).__name__}: {exc}")
         entry = _Entry(command=req.command, digest=digest, waiters=[envelope])
         if not command.immediate:
             self._memory[req.id] = entry

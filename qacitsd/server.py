@@ -71,9 +71,10 @@ class GetArgs(_Args):
 
 
 class AbortArgs(_Args):
-    """abort: why (logged)."""
+    """abort: why (logged, published, in summary.json); `leave`: the star stays where it is."""
 
     reason: StrictStr = Field("", max_length=events.MAX_REASON_CHARS)
+    leave: StrictBool = False
 
 
 class UnlockArgs(_Args):
@@ -260,14 +261,21 @@ class DaemonServer:
             return await self._locked_call(req, lambda _who: _engine_call(e.stop()))
 
         async def abort(req: ServerRequest) -> dict[str, Any]:
-            reason = _parse(AbortArgs, req).reason
-            # always accepted, whoever holds control: it only ever stops things
+            a = _parse(AbortArgs, req)
+            # always accepted, whoever holds control: it only ever stops things (answered at
+            # once: the engine waits for neither the camera nor the telescope)
             name = self._name(req)
             holder = self.lock.holder(time.monotonic())
             self._log.warning("abort_requested", request_id=req.id, client=name,
-                              holder=holder.name if holder else None, reason=reason,
-                              rate_limit=True)
-            return await _engine_call(e.abort(reason or f"aborted by {name}"))
+                              holder=holder.name if holder else None, reason=a.reason,
+                              leave=a.leave, rate_limit=True)
+            operator, _, host = name.partition("@")
+            return await _engine_call(e.abort(a.reason or f"aborted by {name}",
+                                              operator=operator, host=host, leave=a.leave))
+
+        async def return_(req: ServerRequest) -> dict[str, Any]:
+            _parse(NoArgs, req)
+            return await self._locked_call(req, lambda _who: _engine_call(e.return_star()))
 
         async def offset(req: ServerRequest) -> dict[str, Any]:
             a = _parse(OffsetArgs, req)
@@ -322,6 +330,7 @@ class DaemonServer:
             "stop": Command(stop),
             "abort": Command(abort),
             "offset": Command(offset),
+            "return": Command(return_),
             "unlock": Command(unlock),
         }
 
@@ -431,7 +440,8 @@ class DaemonServer:
     async def _heartbeat(self) -> None:
         while True:
             self.publish(events.HEARTBEAT, {"state": self.engine.state.value,
-                                            "t_wall_s": time.time(), "pid": self.pid})
+                                            "t_wall_s": time.time(), "pid": self.pid,
+                                            "instruments": self.engine.health.brief()})
             flush_suppressed()   # the counts of rate-limited log lines, once their window ends
             await self._check_revoked()
             await asyncio.sleep(self.heartbeat_s)

@@ -50,6 +50,9 @@ log = get_logger("sim.servers")
 SCENARIO_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$"
 _SCENARIO_NAME = re.compile(SCENARIO_NAME_PATTERN)
 
+# How long an abort waits for the exposures it cancelled to be over before it answers.
+ABORT_SETTLE_S = 10.0
+
 
 # --------------------------------------------------------------------------------------------
 # Arguments of each command (validated strictly: unknown keys are errors, a number is a JSON
@@ -130,6 +133,13 @@ class InjectArgs(_Args):
     saturated_frames: FrameCount | None = None      # a saturated core on the vortex
     lyot_step: PairPx | None = None                 # the wheel moves now (fraction of D)
     star_lost_lod: FiniteFloat | None = Field(None, ge=-20.0, le=20.0)   # a jump along +x, +y
+    # a slow camera: the next abort_delays aborts (default 1) act and answer this late
+    abort_delay_s: FiniteFloat | None = Field(None, ge=0.0, le=3600.0)
+    abort_delays: FrameCount | None = None
+    # a slow telescope: the next offset_delays offsets (default 1) move at once, then take
+    # this long (wall time) to settle and answer: mid-move meanwhile
+    offset_delay_s: FiniteFloat | None = Field(None, ge=0.0, le=3600.0)
+    offset_delays: FrameCount | None = None
 
 
 class WaitArgs(_Args):
@@ -232,10 +242,13 @@ class Observatory:
         self.stall_render_s = 0.0
         self.frame_faults: Counter[str] = Counter()   # kind → next N frames it spoils
         self.reject_offsets = 0
+        self.abort_delay = (0.0, 0)       # (seconds, how many aborts it still applies to)
+        self.offset_delay = (0.0, 0)      # (seconds, how many offsets it still applies to)
         self.render_wall_s = 2.0          # running guess of a render's wall time (for acks)
         self._render_lock = threading.Lock()
         self._exposing: set[str] = set()
         self._cancels: dict[str, threading.Event] = {}    # request id → its render's cancel
+        self._ended: dict[str, asyncio.Event] = {}         # request id → set once it is over
         self._mask: tuple[World, np.ndarray] | None = None
         self._loading = False
 
@@ -323,6 +336,7 @@ class Observatory:
         cancel = threading.Event()
         self._exposing.add(req.id)
         self._cancels[req.id] = cancel
+        self._ended[req.id] = asyncio.Event()
         rlog = log.bind(request_id=req.id)
         rlog.info("expose_start", t_s=t0, duration_s=duration, subarray=settings.subarray,
                   itime_s=settings.itime_s, coadds=settings.coadds)
@@ -352,6 +366,9 @@ class Observatory:
         finally:
             self._exposing.discard(req.id)
             self._cancels.pop(req.id, None)
+            ended = self._ended.pop(req.id, None)
+            if ended is not None:
+                ended.set()
         s = settings
         result = {
             "origin_px": list(s.origin_px),
@@ -411,9 +428,23 @@ class Observatory:
     async def abort(self, req: ServerRequest) -> dict[str, Any]:
         """Cancel one exposure (by request id) or all in flight; their expose replies `aborted`."""
         a = _parse(AbortArgs, req)
+        delay = self._take_delay("abort_delay")
+        if delay > 0:   # fault injection: a camera slow to act on an abort
+            log.warning("abort_delayed_by_fault_injection", request_id=req.id, delay_s=delay)
+            await asyncio.sleep(delay)
         targets = ([a.request_id] if a.request_id
                    else self.servers["camera"].in_progress("expose"))
+        ends = [self._ended[rid] for rid in targets if rid in self._ended]
         aborted = self._cancel_exposures(targets)
+        # answered once they are over (a render stops at its next check): a configure sent
+        # after this reply finds the camera free
+        if ends:
+            try:
+                await asyncio.wait_for(asyncio.gather(*(e.wait() for e in ends)),
+                                       ABORT_SETTLE_S)
+            except TimeoutError:
+                log.error("abort_unsettled", request_id=req.id, aborted=aborted,
+                          waited_s=ABORT_SETTLE_S)
         log.info("abort", request_id=req.id, aborted=aborted)
         return {"aborted": aborted}
 
@@ -454,9 +485,21 @@ class Observatory:
         settle_s = float(self.world.offset(t, a.dx_px, a.dy_px))
         log.info("offset", request_id=req.id, t_s=t, dx_px=a.dx_px, dy_px=a.dy_px,
                  settle_s=settle_s)
+        delay = self._take_delay("offset_delay")
+        if delay > 0:   # fault injection: moved at once, settling (in wall time) meanwhile
+            log.warning("offset_delayed_by_fault_injection", request_id=req.id, delay_s=delay)
+            await asyncio.sleep(delay)
         await self.clock.advance(settle_s)
         return {"dx_px": a.dx_px, "dy_px": a.dy_px, "settle_s": settle_s, **self._position(),
                 **self._now()}
+
+    def _take_delay(self, name: str) -> float:
+        """An armed delay (`abort_delay` or `offset_delay`) for this call, counted down."""
+        delay_s, left = getattr(self, name)
+        if left <= 0:
+            return 0.0
+        setattr(self, name, (delay_s, left - 1))
+        return float(delay_s)
 
     # ---------------------------------------------------------------- control (sim only)
     def control_handlers(self) -> dict[str, Command]:
@@ -528,7 +571,8 @@ class Observatory:
     async def inject(self, req: ServerRequest) -> dict[str, Any]:
         """Arm faults: stall the next exposure (after its read-out, on the event loop, or in
         its render, holding the render lock as a very long render does), lose the next final
-        reply(ies) of a command."""
+        reply(ies) of a command, slow the next aborts or offsets (in wall time), refuse
+        offsets, spoil frames, move the Lyot stop or the star."""
         a = _parse(InjectArgs, req)
         if a.drop_reply is not None:
             known = self.servers[a.drop_reply.server].commands
@@ -549,6 +593,11 @@ class Observatory:
                 self.frame_faults[kind] = n
         if a.reject_offsets is not None:
             self.reject_offsets = a.reject_offsets
+        if a.abort_delay_s is not None:
+            self.abort_delay = (a.abort_delay_s, 1 if a.abort_delays is None else a.abort_delays)
+        if a.offset_delay_s is not None:
+            self.offset_delay = (a.offset_delay_s,
+                                 1 if a.offset_delays is None else a.offset_delays)
         now = self.clock.now_s()
         if a.lyot_step is not None:
             self.world.apply_scenario_change(now, {"lyot_step": list(a.lyot_step)})

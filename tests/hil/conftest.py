@@ -6,6 +6,8 @@ of the simulator.  `daemon_client` and `sim_client` make clients with the rig's 
 
 from __future__ import annotations
 
+import math
+import sys
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
@@ -30,6 +32,16 @@ class Rig:
     data_root: Path
     client: DaemonClient
     control: RequestClient
+
+    @classmethod
+    def connect(cls, sim: launch.Process, daemon: launch.Process, data_root: Path) -> Rig:
+        """Clients of these processes (close() them)."""
+        return cls(sim, daemon, data_root, daemon_client(daemon), sim_client(sim))
+
+    def close(self) -> None:
+        """Close both clients."""
+        self.client.close()
+        self.control.close()
 
     async def truth(self) -> dict[str, Any]:
         """The simulator's truth now (its control port)."""
@@ -65,6 +77,77 @@ class Rig:
                 await sub.next(timeout_s=1.0)
 
 
+class SimView:
+    """The simulator's own view: its telescope (moves counted) and its camera (exposures)."""
+
+    def __init__(self, rig: Rig) -> None:
+        self.rig = rig
+        self.tel = RequestClient(rig.sim.ready["telescope"], name="telescope", timeout_s=20.0)
+        self.cam = RequestClient(rig.sim.ready["camera"], name="camera", timeout_s=20.0)
+
+    async def moves(self) -> int:
+        return int((await self.tel.request("position")).result["n_offsets"])
+
+    async def actual_px(self) -> tuple[float, float]:
+        a = (await self.rig.truth())["offsets_actual_px"]
+        return (float(a[0]), float(a[1]))
+
+    async def exposing(self) -> set[str]:
+        return set((await self.cam.request("status")).result["exposing"])
+
+    async def until_exposing_other_than(self, before: set[str], timeout_s: float = 60.0
+                                        ) -> str:
+        """The id of an exposure that began after `before` was seen (one round trip a poll)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            now = await self.exposing() - before
+            if now:
+                return sorted(now)[0]
+            assert time.monotonic() < deadline, "the daemon started no new exposure"
+
+    async def until_idle_camera(self, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while await self.exposing():
+            assert time.monotonic() < deadline, "the camera never ended its exposure"
+
+    async def until_moves(self, n: int, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while await self.moves() < n:
+            assert time.monotonic() < deadline, f"the telescope never reached {n} moves"
+
+    async def stall_next_exposure(self, inject: dict[str, Any] | None = None) -> str:
+        """Pause the daemon at its frame boundary, arm a stall (and `inject`), resume it, and
+        return the id of the exposure that then hangs: the daemon is mid-exposure, with no
+        move under way, until it is aborted (no race with an exposure already in flight)."""
+        client = self.rig.client
+        await client.request("pause")
+        await self.rig.wait_state({"paused"}, timeout_s=60.0)
+        await self.rig.control.request("inject", {"stall_expose_s": 60.0, **(inject or {})})
+        before = await self.exposing()
+        await client.request("resume")
+        return await self.until_exposing_other_than(before)
+
+    def close(self) -> None:
+        self.tel.close()
+        self.cam.close()
+
+
+# the simulator's pointing error per offset is 1 mas rms per axis (0.1 px): a star brought back
+# lands within a few of those of where it was
+BACK_PX = 0.6
+
+
+def near_px(a: tuple[float, float], b: tuple[float, float], tol: float = BACK_PX) -> bool:
+    """Whether two positions (px) are within `tol` of each other."""
+    return math.hypot(a[0] - b[0], a[1] - b[1]) < tol
+
+
+def report(capsys: pytest.CaptureFixture[str], text: str) -> None:
+    """A measured figure on the test's output (timings are reported, never asserted)."""
+    with capsys.disabled():
+        sys.stderr.write(f"\n[{text}]\n")
+
+
 def daemon_config(tmp: Path, overrides: dict[str, dict[str, Any]]) -> Path:
     """A copy of config/qacitsd.toml with some tables' keys changed (model path made absolute)."""
     return launch.write_daemon_config(tmp / "qacitsd.toml", overrides)
@@ -93,16 +176,27 @@ def start_rig(tmp: Path, *, scenario: str = "keck-oct2015", profile: str = "fast
                                                       extra=keys.sim_args()),
                        tmp / "sim.log")
     sim.curve = keys
-    cfg = str(daemon_config(tmp, _merged(keys.daemon_config(operators), config)))
     try:
-        daemon = launch.start("qacitsd", launch.daemon_argv(
-            camera=sim.ready["camera"], telescope=sim.ready["telescope"],
-            data_root=tmp / "data", config=cfg), tmp / "qacitsd.log", preexec=preexec)
+        daemon = start_daemon(sim, tmp, config=config, operators=operators, preexec=preexec)
     except Exception:
         sim.stop()
         raise
-    daemon.curve = keys
     return sim, daemon
+
+
+def start_daemon(sim: launch.Process, tmp: Path, *,
+                 config: dict[str, dict[str, Any]] | None = None,
+                 operators: tuple[str, ...] = (),
+                 preexec: Callable[[], None] | None = None) -> launch.Process:
+    """A daemon on `sim`'s instruments with the rig's keys (CURVE on every link), ready."""
+    keys = sim.curve
+    assert keys is not None
+    cfg = str(daemon_config(tmp, _merged(keys.daemon_config(operators), config)))
+    daemon = launch.start("qacitsd", launch.daemon_argv(
+        camera=sim.ready["camera"], telescope=sim.ready["telescope"],
+        data_root=tmp / "data", config=cfg), tmp / "qacitsd.log", preexec=preexec)
+    daemon.curve = keys
+    return daemon
 
 
 def daemon_client(daemon: launch.Process, *, who: str | None = "observer",
@@ -122,6 +216,30 @@ def sim_client(sim: launch.Process, port: str = "control", *, who: str | None = 
     kwargs.setdefault("timeout_s", 20.0)
     return RequestClient(sim.ready[port], name=port,
                          curve=sim.curve.to_sim(who) if who else None, **kwargs)
+
+
+def module_processes(tmp_path_factory: pytest.TempPathFactory, name: str,
+                     config: dict[str, dict[str, Any]] | None = None
+                     ) -> Iterator[tuple[launch.Process, launch.Process, Path]]:
+    """One simulator and one daemon for a module's tests (for a module-scoped fixture)."""
+    tmp = tmp_path_factory.mktemp(name)
+    sim, daemon = start_rig(tmp, config=config)
+    yield sim, daemon, tmp
+    daemon.stop()
+    sim.stop()
+
+
+async def until_event(rig: Rig, topics: list[str], accept: Callable[[str, dict[str, Any]], bool],
+                      timeout_s: float = 60.0) -> dict[str, Any]:
+    """The data of the next telemetry event that `accept` takes (waited for, never slept for)."""
+    deadline = time.monotonic() + timeout_s
+    async with rig.client.subscribe(topics) as sub:
+        while True:
+            remaining = deadline - time.monotonic()
+            assert remaining > 0, f"no such event on {topics} within {timeout_s:g} s"
+            got = await sub.next(timeout_s=remaining)
+            if got is not None and accept(*got):
+                return got[1]
 
 
 @pytest.fixture
@@ -145,8 +263,6 @@ async def rig(rig_factory: Callable[..., tuple[launch.Process, launch.Process]],
               tmp_path: Path) -> AsyncIterator[Rig]:
     """keck-oct2015 on the fast profile, a daemon on it, and clients."""
     sim, daemon = rig_factory()
-    client = daemon_client(daemon)
-    control = sim_client(sim)
-    yield Rig(sim, daemon, tmp_path / "rig0" / "data", client, control)
-    client.close()
-    control.close()
+    rig = Rig.connect(sim, daemon, tmp_path / "rig0" / "data")
+    yield rig
+    rig.close()
