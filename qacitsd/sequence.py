@@ -96,6 +96,8 @@ class Engine:
         self._abort: dict[str, Any] | None = None
         self._fault: dict[str, Any] | None = None
         self._last_outcome: dict[str, Any] | None = None
+        # the net of the manual offsets since the last sequence began (safety.max_manual_sum_px)
+        self.manual_net_px: tuple[float, float] = (0.0, 0.0)
         self._started_mono = time.monotonic()
         self._log = get_logger("qacitsd.sequence")
         self.camera_abort = CameraAbort(camera, self._log)
@@ -206,6 +208,7 @@ class Engine:
         await self._instruments_answer("started")
         self._check(trigger)   # the pings took a moment: another start may have won
         sequence_id = str(uuid.uuid4())
+        self.manual_net_px = (0.0, 0.0)   # safety.max_manual_sum_px counts from each start
         self._run = phases.Run(
             camera=self.camera, telescope=self.telescope, params=params,
             safety=self.settings.safety, plate=self.plate, model=self.model,
@@ -309,14 +312,24 @@ class Engine:
             raise EngineError("offset_refused", (
                 f"offset ({dx_px:+.2f}, {dy_px:+.2f}) px beyond safety.max_offset_px {limit:g}"
                 "; `qacits return` takes the star back to the last converged position"))
+        # a run of offsets, each within the limit, must not walk the star off either
+        total = self.settings.safety.max_manual_sum_px
+        nx, ny = self.manual_net_px[0] + dx_px, self.manual_net_px[1] + dy_px
+        if max(abs(nx), abs(ny)) > total:
+            raise EngineError("offset_refused", (
+                f"the manual offsets since the sequence began would add up to ({nx:+.2f}, "
+                f"{ny:+.2f}) px, beyond safety.max_manual_sum_px {total:g} (now "
+                f"({self.manual_net_px[0]:+.2f}, {self.manual_net_px[1]:+.2f}) px; the next "
+                "sequence starts the count afresh)"))
         try:
             result = await self.telescope.move(dx_px, dy_px, kind="manual", why="manual offset")
         except MoveRefused as exc:
             raise EngineError("busy", str(exc)) from None
         except InstrumentError as exc:
             raise EngineError("instrument", str(exc)) from exc
+        self.manual_net_px = (nx, ny)
         data = {"why": "manual", "kind": "manual", "offset_px": [dx_px, dy_px],
-                "position_px": list(result.position_px),
+                "position_px": list(result.position_px), "manual_net_px": [nx, ny],
                 "sequence_id": self._run.sequence_id if self._run else None}
         await self._emit_quietly(events.Event(events.OFFSET, data))
         return data

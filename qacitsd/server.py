@@ -26,7 +26,15 @@ from instruments.zmq_curve import AllowList, KeyPair, curve_server
 from instruments.zmq_guard import ConnectionGuard, FdBudget
 from instruments.zmq_server import Command, CommandError, RequestServer, ServerRequest
 from qacitsd import events
-from qacitsd.core.lock import Caller, ControlLock, Grant, IdentityError, LockedError, caller
+from qacitsd.core.lock import (
+    Caller,
+    ControlLock,
+    Grant,
+    IdentityError,
+    LockedError,
+    caller,
+    identity,
+)
 from qacitsd.runtime.logs import flush_suppressed, get_logger
 from qacitsd.runtime.validation import problems
 from qacitsd.sequence import Engine, EngineError
@@ -138,8 +146,6 @@ class DaemonServer:
         self.fd_budget = fd_budget
         self._pub_guard: ConnectionGuard | None = None
         self._known_keys: frozenset[str] = frozenset()
-        # the net of the manual offsets since the last sequence began (safety.max_manual_sum_px)
-        self.manual_net_px = [0.0, 0.0]
         self.command_endpoint = command_endpoint
         self.telemetry_endpoint = telemetry_endpoint
         self.heartbeat_s = heartbeat_s
@@ -269,7 +275,9 @@ class DaemonServer:
             self._log.warning("abort_requested", request_id=req.id, client=name,
                               holder=holder.name if holder else None, reason=a.reason,
                               leave=a.leave, rate_limit=True)
-            operator, _, host = name.partition("@")
+            # the operator is who the key (or token) says; the host only the token can tell
+            operator = name.partition("@")[0]
+            host = identity(req.token).partition("@")[2].partition("/")[0]
             return await _engine_call(e.abort(a.reason or f"aborted by {name}",
                                               operator=operator, host=host, leave=a.leave))
 
@@ -280,13 +288,8 @@ class DaemonServer:
         async def offset(req: ServerRequest) -> dict[str, Any]:
             a = _parse(OffsetArgs, req)
 
-            async def run(_who: Caller) -> dict[str, Any]:
-                self._check_manual_sum(a.dx_px, a.dy_px)
-                result = await _engine_call(e.offset(a.dx_px, a.dy_px))
-                self.manual_net_px[0] += a.dx_px
-                self.manual_net_px[1] += a.dy_px
-                return {**result, "manual_net_px": list(self.manual_net_px)}
-            return await self._locked_call(req, run)
+            return await self._locked_call(
+                req, lambda _who: _engine_call(e.offset(a.dx_px, a.dy_px)))
 
         async def unlock(req: ServerRequest) -> dict[str, Any]:
             force = _parse(UnlockArgs, req).force
@@ -333,17 +336,6 @@ class DaemonServer:
             "return": Command(return_),
             "unlock": Command(unlock),
         }
-
-    def _check_manual_sum(self, dx_px: float, dy_px: float) -> None:
-        """Refuse a manual offset that takes the net of them past safety.max_manual_sum_px."""
-        limit = self.engine.settings.safety.max_manual_sum_px
-        nx, ny = self.manual_net_px[0] + dx_px, self.manual_net_px[1] + dy_px
-        if max(abs(nx), abs(ny)) > limit:
-            raise CommandError("offset_refused", (
-                f"the manual offsets since the sequence began would add up to ({nx:+.2f}, "
-                f"{ny:+.2f}) px, beyond safety.max_manual_sum_px {limit:g} (now "
-                f"({self.manual_net_px[0]:+.2f}, {self.manual_net_px[1]:+.2f}) px; the next "
-                "sequence starts the count afresh)"))
 
     # ------------------------------------------------------------------ sockets
     def _socket(self, kind: int, endpoint: str, what: str, hwm: int) -> zmq.Socket[Any]:
@@ -420,8 +412,6 @@ class DaemonServer:
         """Publish an event as telemetry (the frame's pixels stay with the archive)."""
         if event.topic == events.SEQUENCE and event.data.get("event") == "end":
             self.lock.sequence_ended(time.monotonic())
-        elif event.topic == events.SEQUENCE and event.data.get("event") == "start":
-            self.manual_net_px = [0.0, 0.0]
         self.publish(event.topic, event.data)
 
     def publish(self, topic: str, data: Any) -> None:

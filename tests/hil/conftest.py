@@ -82,8 +82,8 @@ class SimView:
 
     def __init__(self, rig: Rig) -> None:
         self.rig = rig
-        self.tel = RequestClient(rig.sim.ready["telescope"], name="telescope", timeout_s=20.0)
-        self.cam = RequestClient(rig.sim.ready["camera"], name="camera", timeout_s=20.0)
+        self.tel = sim_client(rig.sim, "telescope")
+        self.cam = sim_client(rig.sim, "camera")
 
     async def moves(self) -> int:
         return int((await self.tel.request("position")).result["n_offsets"])

@@ -119,9 +119,13 @@ async def test_no_move_after_the_abort_but_the_return(rig: Rig, sim: SimView, ph
 
 
 def _qacits(rig: Rig, *args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    keys = rig.daemon.curve
+    assert keys is not None
     return subprocess.run([str(BIN / "qacits"), "--endpoint", rig.daemon.ready["command"],
-                           "--timeout", "20", *args], capture_output=True, text=True,
-                          timeout=60, env=env, check=False)
+                           "--server-key", str(keys.public("qacitsd")),
+                           "--curve-key", str(keys.secret("observer")), "--timeout", "20",
+                           *args], capture_output=True, text=True, timeout=60, env=env,
+                          check=False)
 
 
 async def test_abort_leave_then_qacits_return_from_the_command_line(rig: Rig, sim: SimView,
@@ -184,7 +188,8 @@ async def test_abort_is_answered_before_a_slow_camera_answers_it(rig: Rig, sim: 
     status = await rig.client.request("status")
     last = status["last_outcome"]
     assert last["outcome"] == "aborted" and last["reason"] == f"slow camera {camera_abort_s:g}"
-    assert last["abort"]["operator"] == "hil-test" and last["abort"]["host"] == "localhost"
+    # with CURVE the operator is the key's name; the host is what the token says
+    assert last["abort"]["operator"] == "observer" and last["abort"]["host"] == "localhost"
     report(capsys, f"camera answering abort after {camera_abort_s:g} s: reply after "
                    f"{reply_s * 1e3:.0f} ms, idle after {idle_s * 1e3:.0f} ms")
     if camera_abort_s < 10.0:   # the last test of the module leaves the camera to it
